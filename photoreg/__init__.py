@@ -1,0 +1,25 @@
+"""photoreg: register and fuse 3D Gaussian Splatting models.
+
+    import photoreg
+    a, b = photoreg.load_model("a.ply"), photoreg.load_model("b.ply")
+    result = photoreg.register(a, b)
+    photoreg.save_model(result.fused, "fused.ply")
+"""
+
+__version__ = "0.1.0"
+
+from .camera import Camera
+from .errors import InputError, PhotoregError, RegistrationFailed
+from .geometry.sim3 import Sim3, umeyama
+from .geometry.transform import transform_model
+from .model import GaussianModel
+from .render import RenderOutput, render
+
+try:  # the I/O and registration modules are optional at import time while they are built
+    from .io import load_model, read_cameras, save_model, write_cameras_json
+except ImportError:  # pragma: no cover
+    pass
+try:
+    from .register.pipeline import RegistrationConfig, RegistrationResult, register
+except ImportError:  # pragma: no cover
+    pass

@@ -1,0 +1,220 @@
+"""Command-line interface: parse, call the Python API, print, exit.
+
+Exit status: 0 ok, 1 internal error, 2 bad input, 3 registration failed, 4 models left out,
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from .errors import InputError, PhotoregError
+
+
+# --- small helpers -------------------------------------------------------------
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(None, f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n or not all(map(_finite, vals)):
+        raise InputError(None, f"{what} must be {n} comma-separated finite numbers, got {text!r}")
+    return vals
+
+
+def _finite(v: float) -> bool:
+    return v == v and abs(v) != float("inf")
+
+
+def check_output(path, inputs=(), overwrite: bool = False) -> Path:
+    """Refuse to write over an input, or over an existing file without --overwrite."""
+    path = Path(path)
+    for p in inputs:
+        if p is not None and Path(p).exists() and path.exists() and os.path.samefile(path, p):
+            raise InputError(path, "output would overwrite an input file")
+    if path.exists() and not overwrite:
+        raise InputError(path, "output exists (use --overwrite to replace it)")
+    if path.parent and not path.parent.exists():
+        raise InputError(path, f"output directory {path.parent} does not exist")
+    return path
+
+
+def _load_sim3_json(path):
+    from .geometry.sim3 import Sim3
+
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(path, f"not a readable JSON file ({e})") from None
+    if not isinstance(data, dict) or "matrix" not in data:
+        raise InputError(path, 'expected a JSON object with a 4x4 "matrix"')
+    try:
+        return Sim3.from_matrix(data["matrix"])
+    except (ValueError, TypeError) as e:
+        raise InputError(path, f'"matrix" is not a valid similarity transform: {e}') from None
+
+
+def _print(args, text: str, payload=None):
+    if getattr(args, "json", False):
+        print(json.dumps(payload if payload is not None else {"message": text}, indent=2))
+    else:
+        print(text)
+
+
+# --- commands --------------------------------------------------------------------
+def cmd_info(args) -> int:
+    from .io import load_model
+    from .stats import format_stats, model_stats
+
+    model = load_model(args.model)
+    stats = model_stats(model)
+    _print(args, f"{args.model}\n{format_stats(stats)}", {"file": str(args.model), **stats})
+    return 0
+
+
+def cmd_transform(args) -> int:
+    from .geometry.sim3 import Sim3
+    from .io import load_model, save_model
+
+    if args.matrix and (args.scale is not None or args.rotvec or args.translate):
+        raise InputError(None, "give either --matrix or --scale/--rotvec/--translate, not both")
+    if args.matrix:
+        T = _load_sim3_json(args.matrix)
+    else:
+        scale = 1.0 if args.scale is None else args.scale
+        if not (_finite(scale) and scale > 0):
+            raise InputError(None, f"--scale must be a positive finite number, got {scale}")
+        rotvec = _floats(args.rotvec, 3, "--rotvec") if args.rotvec else [0.0, 0.0, 0.0]
+        t = _floats(args.translate, 3, "--translate") if args.translate else [0.0, 0.0, 0.0]
+        import math
+
+        T = Sim3.from_params(math.log(scale), rotvec, t)
+    out = check_output(args.output, [args.input], args.overwrite)
+    model = load_model(args.input)
+    save_model(T.apply_to_model(model), out)
+    _print(args, f"wrote {out} ({len(model)} Gaussians, {T})", {"output": str(out), **T.to_dict()})
+    return 0
+
+
+def cmd_render(args) -> int:
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from .io import load_model, read_cameras
+    from .render import render
+
+    cams = read_cameras(args.cameras)
+    if not 0 <= args.index < len(cams):
+        raise InputError(args.cameras, f"camera index {args.index} out of range (file has {len(cams)} cameras)")
+    out = check_output(args.output, [args.model, args.cameras], args.overwrite)
+    model = load_model(args.model)
+    cam = cams[args.index]
+    if args.width:
+        cam = cam.resized(args.width)
+    with torch.no_grad():
+        r = render(model, cam, backend=args.backend, near=args.near)
+    if args.depth:
+        d = r.depth.numpy()
+        valid = r.alpha.numpy() > 0.5
+        lo, hi = (np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0))
+        img = np.clip((d - lo) / max(hi - lo, 1e-12), 0, 1)
+        img = (np.where(valid, 1 - img, 0) * 255).astype(np.uint8)
+    else:
+        img = (r.rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    from .io.safe import atomic_save_image
+
+    atomic_save_image(Image.fromarray(img), out)
+    _print(args, f"wrote {out} ({cam.width}x{cam.height}, camera {args.index} {cam.name!r})", {"output": str(out)})
+    return 0
+
+
+# --- parser ------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="photoreg", description="Register and fuse 3D Gaussian Splatting models.")
+    p.add_argument("--version", action="version", version=f"photoreg {_version()}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("info", help="summarise a model file")
+    s.add_argument("model")
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("transform", help="apply a similarity transform x' = S R x + T to a model")
+    s.add_argument("input")
+    s.add_argument("output")
+    s.add_argument("--scale", type=float)
+    s.add_argument("--rotvec", help="rotation vector RX,RY,RZ in radians")
+    s.add_argument("--translate", help="translation TX,TY,TZ")
+    s.add_argument("--matrix", help='JSON file with a 4x4 "matrix" (upper 3x3 = s*R)')
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_transform)
+
+    s = sub.add_parser("render", help="render a model from one of its cameras")
+    s.add_argument("model")
+    s.add_argument("--cameras", required=True, help="cameras.json, transforms.json or a COLMAP sparse model")
+    s.add_argument("--index", type=int, default=0)
+    s.add_argument("-o", "--output", required=True, help="output image (.png)")
+    s.add_argument("--depth", action="store_true", help="write a depth image instead of colour")
+    s.add_argument("--width", type=int, help="render at this width (intrinsics scaled)")
+    s.add_argument("--backend", default="auto")
+    s.add_argument("--near", type=float, default=0.01)
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_render)
+
+    for register in _extra_commands():
+        register(sub)
+    return p
+
+
+def _extra_commands():
+    """Commands defined next to the features they drive (registration, demo)."""
+    cmds = []
+    try:
+        from .register.commands import add_commands
+
+        cmds.append(add_commands)
+    except ImportError:
+        pass
+    return cmds
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except PhotoregError as e:
+        print(f"photoreg: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("photoreg: interrupted; no partial output was left behind", file=sys.stderr)
+        return 130
+    except Exception as e:  # never a traceback for the user; PHOTOREG_DEBUG=1 shows it
+        if os.environ.get("PHOTOREG_DEBUG"):
+            raise
+        print(f"photoreg: internal error: {type(e).__name__}: {e} (set PHOTOREG_DEBUG=1 for details)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

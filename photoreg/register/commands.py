@@ -1,0 +1,156 @@
+"""`photoreg register` and `photoreg demo`: argument parsing and output files, nothing else."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import InputError, RegistrationFailed
+
+
+def registration_json(files: list[str], result) -> dict:
+    """One entry per input model: its file and the matrix into the first model's frame."""
+    from ..geometry.sim3 import Sim3
+
+    models = [{"file": files[0], **Sim3.identity().to_dict()}]
+    models.append({"file": files[1], **(result.transform.to_dict() if result.transform is not None else
+                                        {"matrix": None, "scale": None, "rotation": None, "translation": None})})
+    body = result.to_dict()
+    body.pop("transform")
+    return {"models": models, **body}
+
+
+def write_json(path: Path, doc: dict) -> None:
+    from ..io.safe import atomic_write_text
+
+    atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
+
+
+def _prepare_outdir(outdir, inputs, overwrite: bool) -> Path:
+    outdir = Path(outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise InputError(outdir, "output path exists and is not a directory")
+    for name in ("fused.ply", "registration.json"):
+        p = outdir / name
+        if p.exists() and not overwrite:
+            raise InputError(p, "output exists (use --overwrite to replace it)")
+        for i in inputs:
+            if i and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
+                raise InputError(p, "output would overwrite an input file")
+    outdir.mkdir(parents=True, exist_ok=True)
+    return outdir
+
+
+def _config(args):
+    from .pipeline import RegistrationConfig
+
+    cfg = RegistrationConfig(progress=not args.quiet, seed=args.seed, backend=args.backend)
+    if args.no_refine:
+        cfg.refine = False
+    if args.scale_stage:
+        cfg.scale_stage = args.scale_stage
+    if getattr(args, "retrieval", None):
+        cfg.retrieval = args.retrieval
+    if getattr(args, "dinov2_model", None):
+        cfg.retrieval_options["model"] = args.dinov2_model
+    if getattr(args, "coarse", None):
+        cfg.coarse = args.coarse
+    return cfg
+
+
+def cmd_register(args) -> int:
+    from ..io import load_model, read_cameras, save_model
+    from .pipeline import register
+
+    if len(args.models) != 2:
+        raise InputError(None, f"register takes two models for now, got {len(args.models)}")
+    outdir = _prepare_outdir(args.output, args.models, args.overwrite)
+    a, b = (load_model(p) for p in args.models)
+    cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
+    cams_b = read_cameras(args.cameras_b) if args.cameras_b else None
+    result = register(a, b, cams_a, cams_b, config=_config(args))
+    doc = registration_json([Path(p).name for p in args.models], result)
+    doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
+    write_json(outdir / "registration.json", doc)
+    if result.success or (args.force and result.transform is not None):
+        save_model(result.fuse(a, b, mode=args.fuse), outdir / "fused.ply")
+    _report(args, result, outdir)
+    if not result.success:
+        raise RegistrationFailed(f"registration failed: {result.reason}"
+                                 + ("" if args.force else "; no fused.ply written (use --force to write it anyway)"))
+    return 0
+
+
+def _report(args, result, outdir, extra: str = ""):
+    if args.json:
+        print(json.dumps(json.loads((outdir / "registration.json").read_text()), indent=2))
+        return
+    T = result.transform
+    lines = [f"{'registered' if result.success else 'FAILED'}: confidence {result.confidence:.2f} ({result.reason})"]
+    if T is not None:
+        lines.append(f"  transform B -> A: {T}")
+        lines.append(f"  overlap {result.overlap_fraction:.2f}, photometric residual {result.photometric_residual:.4f}, "
+                     f"coarse inliers {result.stages['coarse']['n_inliers']}")
+    lines.append("  timings: " + ", ".join(f"{k} {v:.1f}s" for k, v in result.timings.items()))
+    if extra:
+        lines.append(extra)
+    lines.append(f"  wrote {outdir}/registration.json" + (" and fused.ply" if (outdir / 'fused.ply').exists() else ""))
+    print("\n".join(lines))
+
+
+def cmd_demo(args) -> int:
+    from ..demo.run import run_demo, write_demo_outputs
+
+    if not 0.05 <= args.overlap <= 0.9:
+        raise InputError(None, f"--overlap must be in [0.05, 0.9], got {args.overlap}")
+    outdir = _prepare_outdir(args.output, [], args.overwrite)
+    out = run_demo(args.overlap, args.seed, config=_config(args), n_gaussians=args.gaussians)
+    doc = write_demo_outputs(out, outdir, args.overlap, args.seed)
+    e = doc["demo"]["errors"]
+    extra = ""
+    if "final" in e:
+        f, c = e["final"], e.get("coarse", {})
+        extra = (f"  errors vs truth (coarse -> final): rotation {c.get('rotation_deg', float('nan')):.3f} -> "
+                 f"{f['rotation_deg']:.3f} deg, translation {100 * c.get('translation_frac', float('nan')):.3f} -> "
+                 f"{100 * f['translation_frac']:.3f} % of extent, scale {100 * c.get('scale_rel', float('nan')):.3f} -> "
+                 f"{100 * f['scale_rel']:.3f} %")
+        if "psnr_fused" in e:
+            extra += (f"\n  held-out PSNR of the fused model: {e['psnr_fused']:.2f} dB "
+                      f"(with the true transform: {e['psnr_fused_with_true_transform']:.2f} dB)")
+    _report(args, out["result"], outdir, extra)
+    if not out["result"].success:
+        raise RegistrationFailed(f"demo registration failed: {out['result'].reason}")
+    return 0
+
+
+def _common(s):
+    s.add_argument("-o", "--output", required=True, help="output directory")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-refine", action="store_true", help="skip photometric refinement")
+    s.add_argument("--scale-stage", choices=["check", "on", "off"],
+                   help="depth-ratio scale: report it (check, default), use it (on), or skip it")
+    s.add_argument("--backend", default="auto", help="renderer: auto, numba, torch, gsplat")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.add_argument("--json", action="store_true", help="print registration.json")
+
+
+def add_commands(sub) -> None:
+    s = sub.add_parser("register", help="register model B (and more) into model A's frame and fuse them")
+    s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
+    s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP)")
+    s.add_argument("--cameras-b", help="cameras of the second model")
+    s.add_argument("--fuse", choices=["concat", "resolve"], default="concat",
+                   help="stack both models, or keep the better-observed model in overlapping regions")
+    s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
+    s.add_argument("--retrieval", choices=["sift", "dinov2"])
+    s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")
+    s.add_argument("--coarse", choices=["keypoints", "dust3r"])
+    _common(s)
+    s.set_defaults(func=cmd_register)
+
+    s = sub.add_parser("demo", help="built-in demonstration on a procedural room with a known transform")
+    s.add_argument("--overlap", type=float, default=0.5)
+    s.add_argument("--gaussians", type=int, default=40_000, help="Gaussians in the generated scene")
+    _common(s)
+    s.set_defaults(func=cmd_demo)

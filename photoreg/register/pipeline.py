@@ -1,0 +1,232 @@
+"""register(): the PhotoReg pipeline for two models, stage by stage.
+
+    views -> retrieval (top-k cross-model pairs) -> coarse Sim(3) -> scale cross-check
+          -> photometric refinement -> confidence -> (fusion, by the caller or the CLI)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..errors import InputError
+from ..geometry.rotation import rotation_angle
+from ..geometry.sim3 import Sim3
+from ..model import GaussianModel
+from .fuse import fuse
+from .refine import refine
+from .scale import depth_ratio_rescale
+from .views import auto_cameras, render_views, robust_bounds
+
+
+@dataclass
+class RegistrationConfig:
+    retrieval: str = "sift"
+    retrieval_options: dict = field(default_factory=dict)
+    coarse: str = "keypoints"
+    coarse_options: dict = field(default_factory=dict)
+    top_k: int = 5
+    n_views: int = 24  # viewpoints per model when it came without cameras
+    match_width: int = 256  # render width for matching
+    scale_stage: str = "check"  # "check": report only; "on": replace the coarse scale; "off"
+    refine: bool = True
+    refine_widths: tuple = (64, 128, 256)
+    refine_iters: int = 10
+    refine_views: int = 6
+    min_confidence: float = 0.5
+    backend: str = "auto"
+    seed: int = 0
+    progress: bool = False
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of registering model B into model A's frame (Open3D-style summary fields included)."""
+
+    transform: Sim3 | None  # maps B's coordinates into A's frame
+    success: bool
+    confidence: float
+    reason: str
+    stages: dict  # per-stage estimates and diagnostics
+    timings: dict
+    overlap_fraction: float = 0.0
+    photometric_residual: float = math.nan
+    pairs: list = field(default_factory=list)
+    evidence: dict = field(default_factory=dict)
+
+    @property
+    def transformation(self) -> np.ndarray:
+        return (self.transform or Sim3.identity()).matrix().detach().numpy()
+
+    @property
+    def fitness(self) -> float:
+        return self.overlap_fraction
+
+    @property
+    def inlier_rmse(self) -> float:
+        return float(self.stages.get("coarse", {}).get("rmse", math.nan))
+
+    def fuse(self, model_a: GaussianModel, model_b: GaussianModel, mode: str = "concat") -> GaussianModel:
+        if self.transform is None:
+            raise ValueError("registration produced no transform")
+        return fuse([model_a, model_b], [Sim3.identity(), self.transform], mode=mode)
+
+    def to_dict(self) -> dict:
+        return {
+            "success": self.success,
+            "confidence": self.confidence,
+            "reason": self.reason,
+            "transform": self.transform.to_dict() if self.transform is not None else None,
+            "overlap_fraction": self.overlap_fraction,
+            "photometric_residual": self.photometric_residual,
+            "evidence": self.evidence,
+            "stages": self.stages,
+            "timings": self.timings,
+            "pairs": self.pairs,
+        }
+
+
+def _log(config, msg):
+    if config.progress:
+        print(f"[photoreg] {msg}", file=sys.stderr, flush=True)
+
+
+def _sim3_summary(T: Sim3 | None) -> dict | None:
+    return None if T is None else T.to_dict()
+
+
+def _check_model(model: GaussianModel, name: str):
+    if len(model) == 0:
+        raise InputError(name, "model has no Gaussians")
+    if not bool(model.finite_mask().all()):
+        raise InputError(name, "model has non-finite values (drop them before registering)")
+
+
+def _cameras_for(model, cameras, config, name):
+    if cameras:
+        return [c.resized(config.match_width) for c in cameras]
+    h = round(config.match_width * 3 / 4)
+    return auto_cameras(model, config.n_views, config.match_width, h, seed=config.seed)
+
+
+def confidence_from(evidence: dict) -> tuple[float, str]:
+    """Combine independent evidence into a confidence in [0, 1] and the weakest reason."""
+    terms = {
+        "inliers": np.clip((evidence.get("n_inliers", 0) - 10) / 30.0, 0, 1),
+        "inlier_ratio": np.clip(evidence.get("inlier_ratio", 0.0) / 0.25, 0, 1),
+        "overlap": np.clip(evidence.get("overlap_fraction", 0.0) / 0.08, 0, 1),
+        "photometric": np.clip((0.85 - evidence.get("residual_ratio", 1.0)) / 0.35, 0, 1),
+        "agreement": np.clip((6.0 - evidence.get("coarse_refined_deg", 0.0)) / 4.0, 0, 1)
+        * np.clip((0.15 - evidence.get("coarse_refined_scale", 0.0)) / 0.1, 0, 1),
+    }
+    weakest = min(terms, key=terms.get)
+    conf = float(np.prod([max(v, 1e-6) for v in terms.values()]) ** (1.0 / len(terms)))
+    if min(terms.values()) == 0:
+        conf = min(conf, 0.25)
+    return conf, weakest
+
+
+def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Camera] | None = None,
+             cameras_b: list[Camera] | None = None, config: RegistrationConfig | None = None) -> RegistrationResult:
+    """Find the Sim(3) that maps model_b into model_a's frame."""
+    from .coarse import estimate_coarse
+    from .retrieval import rank_pairs
+
+    config = config or RegistrationConfig()
+    _check_model(model_a, "model A")
+    _check_model(model_b, "model B")
+    timings: dict = {}
+    stages: dict = {}
+    torch.manual_seed(config.seed)
+
+    t0 = time.perf_counter()
+    _, extent_a, _ = robust_bounds(model_a)
+    _, extent_b, _ = robust_bounds(model_b)
+    near_a, near_b = 1e-3 * extent_a, 1e-3 * extent_b
+    cams_a = _cameras_for(model_a, cameras_a, config, "A")
+    cams_b = _cameras_for(model_b, cameras_b, config, "B")
+    _log(config, f"rendering {len(cams_a)} + {len(cams_b)} views at {config.match_width} px")
+    views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a)
+    views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b)
+    timings["views"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _log(config, f"ranking cross-model pairs ({config.retrieval})")
+    pairs = rank_pairs(views_a, views_b, backend=config.retrieval, top_k=config.top_k, **config.retrieval_options)
+    timings["retrieval"] = time.perf_counter() - t0
+    pair_list = [{"a": int(p.i), "b": int(p.j), "score": float(p.score),
+                  "camera_a": cams_a[p.i].name, "camera_b": cams_b[p.j].name} for p in pairs]
+
+    t0 = time.perf_counter()
+    _log(config, f"coarse registration ({config.coarse})")
+    coarse = estimate_coarse(views_a, views_b, pairs, backend=config.coarse, **config.coarse_options)
+    timings["coarse"] = time.perf_counter() - t0
+    stages["coarse"] = {
+        "transform": _sim3_summary(coarse.transform), "n_correspondences": int(coarse.n_correspondences),
+        "n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio),
+        "rmse": float(coarse.rmse), "pairs_used": [list(map(int, p)) for p in coarse.pairs_used],
+    }
+    evidence = {"n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio)}
+    if coarse.transform is None:
+        return RegistrationResult(None, False, 0.0, "coarse registration found no consistent matches "
+                                  f"({coarse.n_inliers} inliers): the models may not overlap",
+                                  stages, timings, pairs=pair_list, evidence=evidence)
+    T = coarse.transform
+
+    # the cameras where the two models are compared: the best pairs' cameras, all in A's frame
+    ref_cams: list[Camera] = []
+    for p in pairs:
+        for cam in (cams_a[p.i], T.apply_to_camera(cams_b[p.j])):
+            if len(ref_cams) < config.refine_views:
+                ref_cams.append(cam)
+
+    t0 = time.perf_counter()
+    scale_info = depth_ratio_rescale(model_a, model_b, T, ref_cams[::2] or ref_cams, backend=config.backend,
+                                     near=near_a, width=min(config.match_width, 128))
+    stages["scale"] = {"depth_ratio_scale": scale_info.scale, "coarse_scale": float(T.scale),
+                       "relative_difference": scale_info.scale / float(T.scale) - 1, "mode": config.scale_stage}
+    if config.scale_stage == "on" and scale_info.transform is not None:
+        T = scale_info.transform
+    timings["scale"] = time.perf_counter() - t0
+
+    pivot = torch.as_tensor(coarse.dst_a[coarse.inliers], dtype=torch.float64).mean(0)
+    t0 = time.perf_counter()
+    if config.refine:
+        _log(config, f"photometric refinement at {len(ref_cams)} viewpoints, widths {list(config.refine_widths)}")
+        ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
+                     max_iters=config.refine_iters, backend=config.backend, near=near_a)
+        T_final = ref.transform
+        stages["refine"] = {"transform": _sim3_summary(T_final), "loss_initial": ref.loss_initial,
+                            "loss_final": ref.loss_final, "iterations": ref.iterations,
+                            "history": [list(h) for h in ref.history]}
+        overlap, residual = ref.overlap_fraction, ref.loss_final
+    else:
+        T_final = T
+        from .refine import photometric_residual
+
+        overlap, residual = photometric_residual(model_a, model_b, T, ref_cams, width=config.refine_widths[-1],
+                                                 backend=config.backend, near=near_a)
+    timings["refine"] = time.perf_counter() - t0
+
+    from .refine import image_contrast
+
+    contrast = image_contrast(model_a, ref_cams, width=config.refine_widths[-1], backend=config.backend, near=near_a)
+    evidence.update({
+        "overlap_fraction": float(overlap),
+        "photometric_residual": float(residual),
+        "residual_ratio": float(residual / max(contrast, 1e-6)),
+        "coarse_refined_deg": float(np.degrees(float(rotation_angle(T_final.R @ coarse.transform.R.T)))),
+        "coarse_refined_scale": float(abs(math.log(float(T_final.scale) / float(coarse.transform.scale)))),
+    })
+    conf, weakest = confidence_from(evidence)
+    success = conf >= config.min_confidence
+    reason = "ok" if success else f"low confidence {conf:.2f} (weakest evidence: {weakest})"
+    timings["total"] = sum(timings.values())
+    return RegistrationResult(T_final, success, conf, reason, stages, timings, overlap_fraction=float(overlap),
+                              photometric_residual=float(residual), pairs=pair_list, evidence=evidence)

@@ -1,0 +1,89 @@
+"""EWA projection of 3D Gaussians to screen-space 2D Gaussians (differentiable, pure torch)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..camera import Camera
+from ..geometry.rotation import quat_to_matrix
+from ..geometry.sh import eval_sh
+
+EPS2D = 0.3  # pixel-space low-pass added to every 2D covariance, as in 3DGS and gsplat
+
+
+@dataclass
+class Projected:
+    means2d: torch.Tensor  # (M, 2) pixels
+    conics: torch.Tensor  # (M, 3) inverse 2D covariance (a, b, c)
+    colors: torch.Tensor  # (M, 3)
+    opacities: torch.Tensor  # (M,)
+    depths: torch.Tensor  # (M,) camera z
+    radii: torch.Tensor  # (M,) pixel radius, float
+    index: torch.Tensor  # (M,) which input Gaussians these are
+
+
+def frustum_cull(means: torch.Tensor, camera: Camera, near: float, margin: float = 0.15) -> torch.Tensor:
+    """Indices of Gaussians whose centre is in front of the camera and near its field of view.
+
+    The margin (a fraction of the image) keeps large Gaussians centred just outside the image."""
+    with torch.no_grad():
+        R = camera.R.to(means.dtype)
+        pc = means.detach() @ R.T + camera.t.to(means.dtype)
+        z = pc[:, 2]
+        zs = z.clamp_min(1e-12)
+        u = camera.fx * pc[:, 0] / zs + camera.cx
+        v = camera.fy * pc[:, 1] / zs + camera.cy
+        mw, mh = margin * camera.width, margin * camera.height
+        keep = (z > near) & (u > -mw) & (u < camera.width + mw) & (v > -mh) & (v < camera.height + mh)
+        return torch.nonzero(keep).squeeze(1)
+
+
+def project(means, quats, log_scales, opacity_logits, sh, camera: Camera, *, near: float = 0.01,
+            cull: bool = True) -> Projected:
+    """Project Gaussians into `camera`. Gaussians behind the near plane or off-screen are dropped."""
+    dtype = means.dtype
+    index = frustum_cull(means, camera, near) if cull else torch.arange(means.shape[0])
+    means, quats, log_scales = means[index], quats[index], log_scales[index]
+    opacity_logits, sh = opacity_logits[index], sh[index]
+
+    R = camera.R.to(dtype)
+    pc = means @ R.T + camera.t.to(dtype)
+    x, y, z = pc.unbind(1)
+    z = z.clamp_min(near)
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+
+    rot = quat_to_matrix(quats)
+    M = rot * torch.exp(log_scales)[:, None, :]
+    cov_world = M @ M.transpose(1, 2)
+    cov_cam = R @ cov_world @ R.T
+
+    # clamp the Jacobian's view angle (as gsplat does) for Gaussians far outside the image
+    tan_x, tan_y = 0.5 * camera.width / fx, 0.5 * camera.height / fy
+    tx = z * torch.clamp(x / z, -(cx / fx + 0.3 * tan_x), (camera.width - cx) / fx + 0.3 * tan_x)
+    ty = z * torch.clamp(y / z, -(cy / fy + 0.3 * tan_y), (camera.height - cy) / fy + 0.3 * tan_y)
+    zero = torch.zeros_like(z)
+    J = torch.stack([fx / z, zero, -fx * tx / (z * z), zero, fy / z, -fy * ty / (z * z)], dim=1).reshape(-1, 2, 3)
+    cov2d = J @ cov_cam @ J.transpose(1, 2)
+    a = cov2d[:, 0, 0] + EPS2D
+    b = cov2d[:, 0, 1]
+    c = cov2d[:, 1, 1] + EPS2D
+    det = a * c - b * b
+    ok = det > 0
+    det_safe = torch.where(ok, det, torch.ones_like(det))
+    conics = torch.stack([c / det_safe, -b / det_safe, a / det_safe], dim=1)
+    mid = 0.5 * (a + c)
+    lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
+    radii = torch.ceil(3.0 * torch.sqrt(lam)).detach()
+    radii = torch.where(ok, radii, torch.zeros_like(radii))
+
+    means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=1)
+    on_screen = (means2d[:, 0] + radii > 0) & (means2d[:, 0] - radii < camera.width) & \
+                (means2d[:, 1] + radii > 0) & (means2d[:, 1] - radii < camera.height)
+    radii = torch.where(on_screen, radii, torch.zeros_like(radii))
+
+    dirs = means - camera.center.to(dtype)
+    dirs = dirs / dirs.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    colors = torch.clamp_min(eval_sh(sh, dirs) + 0.5, 0.0)
+    return Projected(means2d, conics, colors, torch.sigmoid(opacity_logits), z, radii, index)
