@@ -2,7 +2,7 @@
 
     import photoreg
     a, b = photoreg.load_model("a.ply"), photoreg.load_model("b.ply")
-    result = photoreg.register(a, b)
+    result = photoreg.registration(a, b)
     photoreg.save_model(result.fused, "fused.ply")
 """
 
@@ -20,6 +20,6 @@ try:  # the I/O and registration modules are optional at import time while they 
 except ImportError:  # pragma: no cover
     pass
 try:
-    from .register.pipeline import RegistrationConfig, RegistrationResult, register
+    from .registration.pipeline import RegistrationConfig, RegistrationResult, register
 except ImportError:  # pragma: no cover
     pass

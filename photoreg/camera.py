@@ -50,7 +50,7 @@ class Camera:
         up = torch.as_tensor(up, dtype=torch.float64)
         z = target - eye
         z = z / z.norm()
-        x = torch.linalg.cross(z, -up)
+        x = torch.linalg.cross(z, up)  # right = forward x up, so `up` appears at the top (y is down)
         if x.norm() < 1e-9:  # looking along up: pick any perpendicular
             x = torch.linalg.cross(z, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
         x = x / x.norm()

@@ -180,7 +180,7 @@ def _extra_commands():
     """Commands defined next to the features they drive (registration, demo)."""
     cmds = []
     try:
-        from .register.commands import add_commands
+        from .registration.commands import add_commands
 
         cmds.append(add_commands)
     except ImportError:
@@ -205,6 +205,9 @@ def main(argv=None) -> int:
     except PhotoregError as e:
         print(f"photoreg: error: {e}", file=sys.stderr)
         return e.exit_code
+    except BrokenPipeError:  # e.g. `photoreg info x.ply --json | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("photoreg: interrupted; no partial output was left behind", file=sys.stderr)
         return 130

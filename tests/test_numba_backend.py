@@ -122,7 +122,7 @@ NAMES = ["means2d", "conics", "colors", "opacities", "depths", "background"]
 
 @pytest.fixture(scope="module", autouse=True)
 def _warm():
-    nb.warmup((torch.float32, torch.float64))
+    nb.warmup()
 
 
 # ------------------------------------------------------------------------------------------

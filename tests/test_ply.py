@@ -96,11 +96,9 @@ def _assert_models_identical(a, b, extra_names=None):
 # ------------------------------------------------------------------------------------------
 # reading files from an independent writer
 # ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("degree", [0, 1, 2, 3])
-@pytest.mark.parametrize("fmt", ["little", "big", "ascii"])
+@pytest.mark.parametrize("fmt,degree", [(f, d) for f in ("little", "big") for d in range(4)]
+                         + [("ascii", 0), ("ascii", 3)])
 def test_plyfile_written_file_read_exactly(tmp_path, degree, fmt):
-    if fmt == "ascii" and degree in (1, 2):
-        pytest.skip("ascii covered by degrees 0 and 3")
     rng = np.random.default_rng(degree)
     cols = _inria_fields(rng, 50, degree)
     cols["semantic"] = rng.integers(0, 255, 50).astype(np.uint8)  # a trainer extra
@@ -133,7 +131,8 @@ def test_every_property_type(tmp_path, fmt):
     model = read_ply(path)
     np.testing.assert_array_equal(model.means[:, 0].numpy(), cols["x"].astype(np.float32))
     np.testing.assert_array_equal(model.opacity_logits.numpy(), cols["opacity"].astype(np.float32))
-    np.testing.assert_array_equal(model.log_scales[:, 0].numpy(), cols["scale_0"].astype(np.float32))
+    np.testing.assert_array_equal(model.log_scales[:, 0].numpy(),
+                                  cols["scale_0"].astype(np.float32))
     np.testing.assert_array_equal(model.sh[:, 0, 2].numpy(), cols["f_dc_2"].astype(np.float32))
     np.testing.assert_array_equal(model.sh[:, 1, 1].numpy(), cols["f_rest_3"].astype(np.float32))
     assert list(model.extras) == ["nx", "ny", "nz", "e_i1", "e_u2", "e_f8"]
@@ -144,8 +143,8 @@ def test_every_property_type(tmp_path, fmt):
 
 def _header(props, fmt="binary_little_endian", n=2, pre="", post=""):
     lines = ["ply", f"format {fmt} 1.0", "comment made by hand", "obj_info nothing", pre,
-             f"element vertex {n}"] + [f"property {t} {name}" for t, name in props] + [post,
-                                                                                         "end_header"]
+             f"element vertex {n}"]
+    lines += [f"property {t} {name}" for t, name in props] + [post, "end_header"]
     return ("\n".join(ln for ln in lines if ln) + "\n").encode()
 
 
@@ -295,6 +294,8 @@ def test_write_is_atomic(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.ply"]  # no temporary left
     with pytest.raises(InputError, match="shape"):
         write_ply(_random_model(rng, 5, 0, {"bad": np.zeros((5, 2))}), path)
+    with pytest.raises(InputError, match="clashes with a standard 3DGS field"):
+        write_ply(_random_model(rng, 5, 0, {"f_rest_0": np.zeros(5, np.float32)}), path)
     with pytest.raises(InputError, match="does not exist"):
         write_ply(_random_model(rng, 5, 0), tmp_path / "nowhere" / "x.ply")
     assert path.read_bytes() == before
@@ -378,8 +379,8 @@ def test_bad_header_lines(tmp_path):
     good = _good_bytes(tmp_path)
     _expect_error(tmp_path, good.replace(b"element vertex 4", b"element vertex four"),
                   r"line \d+ .*element count 'four' is not an integer")
-    _expect_error(tmp_path, good.replace(b"comment", b"comment") .replace(
-        b"property float x", b"property float x extra_word"), "expected 'property <type> <name>'")
+    _expect_error(tmp_path, good.replace(b"property float x", b"property float x extra_word"),
+                  "expected 'property <type> <name>'")
     _expect_error(tmp_path, good.replace(b"property float y", b"property half y"),
                   "unknown property type 'half'")
     _expect_error(tmp_path, good.replace(b"end_header", b"hello world\nend_header"),

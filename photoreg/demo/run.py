@@ -48,7 +48,7 @@ def run_demo(overlap: float = 0.5, seed: int = 0, config=None, n_gaussians: int 
              evaluate_psnr: bool = True) -> dict:
     """Generate, register, evaluate. Returns a dict with the data, the result and the errors."""
     from ..eval.metrics import transform_errors
-    from ..register.pipeline import register
+    from ..registration.pipeline import register
 
     t0 = time.perf_counter()
     d = make_demo_pair(overlap, seed, n_gaussians)
@@ -73,7 +73,7 @@ def run_demo(overlap: float = 0.5, seed: int = 0, config=None, n_gaussians: int 
 def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> dict:
     """model_a.ply, model_b.ply, cameras_*.json, fused.ply (when registered), registration.json."""
     from ..io import save_model, write_cameras_json
-    from ..register.commands import registration_json, write_json
+    from ..registration.commands import registration_json, write_json
 
     d, result = out["data"], out["result"]
     outdir.mkdir(parents=True, exist_ok=True)

@@ -9,8 +9,8 @@ Everything here is deterministic given a seed (numpy ``Generator`` only, no glob
   neighbours, so renders look like continuous surfaces. Colours come from a per-surface random
   texture: multi-octave value noise, random sinusoids, blobs and framed "posters" -- rich and not
   periodic, so SIFT matches between views are unambiguous.
-* :func:`make_trajectories` puts two camera arcs (and held-out test views) on a circle around the room
-  centre, looking outward and slightly down, with the arcs' offset solved so that the visible-set IoU
+* :func:`make_trajectories` puts two camera arcs (and held-out test views) on an ellipse around the
+  room centre, looking outward and slightly down, with the arcs' offset solved so that the visible-set IoU
   (:func:`overlap_fraction`) hits the requested overlap.
 * :func:`make_partial_model` imitates what a 3DGS trainer would give from a set of cameras.
 * :func:`random_sim3` draws a random similarity transform.
@@ -22,6 +22,7 @@ means only; occlusion is *not* modelled (a wall behind a box counts as seen).
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import torch
@@ -36,6 +37,7 @@ ROOM_SIZE = (8.0, 6.0, 3.0)  # x, y, z extents; floor at z = 0, walls at x = +-4
 DEFAULT_EXTENT = float(np.linalg.norm(ROOM_SIZE))  # bounding-box diagonal of the room, ~10.44
 CAMERA_HEIGHT = 1.5
 CAMERA_RADII = (1.8, 1.2)  # semi-axes (x, y) of the ellipse the cameras fly on
+_SIGMA = 0.7  # in-plane sigma / sample spacing: neighbours overlap, no seams
 _KEEP_OUT = (CAMERA_RADII[0] + 0.6, CAMERA_RADII[1] + 0.6)  # objects stay outside this ellipse
 
 __all__ = [
@@ -130,7 +132,7 @@ class _Texture:
         self.base = rng.uniform(0.2, 0.8, 3)
         # Value-noise octaves: (cell size, rgb mixing matrix, lattice values)
         self.octaves = []
-        for cell, amp in ((1.1, 0.16), (0.4, 0.11), (0.14, 0.07)):
+        for cell, amp in ((1.1, 0.16), (0.4, 0.14), (0.14, 0.07)):
             gu = int(math.ceil(size_u / cell)) + 3
             gv = int(math.ceil(size_v / cell)) + 3
             lattice = rng.standard_normal((gu, gv, 2))
@@ -146,15 +148,15 @@ class _Texture:
             rng.normal(0.0, 0.04, (k, 3)),
         )
         # Blobs: discs and rings with sharp edges
-        n_blobs = int(rng.poisson(1.2 * busy * area)) + 2
+        n_blobs = int(rng.poisson(4.0 * busy * area)) + 2
         self.blobs = []
         for _ in range(n_blobs):
             c = rng.uniform(0, 1, 2) * self.size
-            r = float(np.exp(rng.uniform(np.log(0.05), np.log(0.3))))
+            r = float(np.exp(rng.uniform(np.log(0.06), np.log(0.25))))
             ring = rng.random() < 0.3
             self.blobs.append((c, r, ring, rng.uniform(0.25 * r, 0.6 * r), rng.uniform(0.0, 1.0, 3)))
         # Posters: framed rectangles with their own content
-        n_posters = int(rng.poisson(0.3 * busy * area)) + (1 if area > 0.5 else 0)
+        n_posters = int(rng.poisson(0.45 * busy * area)) + (1 if area > 0.5 else 0)
         self.posters = []
         for _ in range(n_posters):
             w = float(rng.uniform(0.3, 0.8) * min(size_u, 1.6))
@@ -205,17 +207,28 @@ class _Texture:
             col += self._value_noise(lattice, cell, u, v) @ mix
         kvec, phase, amp = self.waves
         col += np.sin(uv @ kvec.T + phase) @ amp
+        # Blobs and posters only touch points in a u-range: find those by binary search.
+        order = np.argsort(u, kind="stable")
+        us = u[order]
+
+        def near_u(lo, hi):
+            i0, i1 = np.searchsorted(us, [lo, hi])
+            return order[i0:i1]
+
         for c, r, ring, width, bcol in self.blobs:
-            d = np.hypot(u - c[0], v - c[1])
+            idx = near_u(c[0] - r - width, c[0] + r + width)
+            d = np.hypot(u[idx] - c[0], v[idx] - c[1])
             m = (np.abs(d - r) < 0.5 * width) if ring else (d < r)
-            col[m] = bcol
+            col[idx[m]] = bcol
         for p in self.posters:
             u0, v0, w, h = p["box"]
-            lu, lv = u - u0, v - v0
+            idx = near_u(u0, u0 + w)
+            lu, lv = u[idx] - u0, v[idx] - v0
             inside = (lu >= 0) & (lu <= w) & (lv >= 0) & (lv <= h)
             if not inside.any():
                 continue
             lu, lv = lu[inside], lv[inside]
+            inside = idx[inside]
             f = p["frame"]
             frame = (lu < f) | (lu > w - f) | (lv < f) | (lv > h - f)
             kind = p["kind"]
@@ -242,8 +255,10 @@ class _Texture:
 class _Surfaces:
     """Accumulates surface samples: means, tangent frames, in-plane sigmas, colours, labels."""
 
-    def __init__(self, rng: np.random.Generator, spacing: float, sh_k: int):
+    def __init__(self, rng: np.random.Generator, spacing: float, sh_k: int,
+                 sh_rng: np.random.Generator):
         self.rng = rng
+        self.sh_rng = sh_rng  # separate stream: geometry and colours do not depend on sh_degree
         self.spacing = spacing
         self.sh_k = sh_k
         self.parts: list[dict] = []
@@ -257,7 +272,7 @@ class _Surfaces:
     def _add(self, label, means, t1, t2, s1, s2, uv, texture):
         self.parts.append(
             dict(label=self._label(label), means=means, t1=t1, t2=t2, s1=s1, s2=s2,
-                 rgb=texture(uv), view=self.rng.normal(0.0, 0.06, (self.sh_k - 1, 3)))
+                 rgb=texture(uv), view=self.sh_rng.normal(0.0, 0.06, (15, 3))[: self.sh_k - 1])
         )
 
     def plane(self, label, origin, eu, ev, wu, wv, texture=None, count=None):
@@ -271,8 +286,8 @@ class _Surfaces:
             nu = max(1, round(math.sqrt(count * wu / wv)))
             nv = max(1, math.ceil(count / nu))
         gu, gv = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
-        gu = gu.ravel() + 0.5 + rng.uniform(-0.3, 0.3, gu.size)
-        gv = gv.ravel() + 0.5 + rng.uniform(-0.3, 0.3, gv.size)
+        gu = gu.ravel() + 0.5 + rng.uniform(-0.2, 0.2, gu.size)
+        gv = gv.ravel() + 0.5 + rng.uniform(-0.2, 0.2, gv.size)
         if count is not None and gu.size > count:
             keep = np.sort(rng.permutation(gu.size)[:count])
             gu, gv = gu[keep], gv[keep]
@@ -281,7 +296,7 @@ class _Surfaces:
         m = len(means)
         texture = texture or _Texture(rng, wu, wv)
         self._add(label, means, np.tile(eu, (m, 1)), np.tile(ev, (m, 1)),
-                  np.full(m, 0.6 * wu / nu), np.full(m, 0.6 * wv / nv), uv, texture)
+                  np.full(m, _SIGMA * wu / nu), np.full(m, _SIGMA * wv / nv), uv, texture)
 
     def box(self, label, centre_xy, size, yaw, z0=0.0, bottom=False):
         """An upright box (w, d, h) standing at height z0, rotated by `yaw` about z."""
@@ -314,7 +329,7 @@ class _Surfaces:
         rxy = np.sqrt(np.maximum(1 - cz**2, 0))
         nrm = np.stack([rxy * np.cos(phi), rxy * np.sin(phi), cz], 1)
         t1, t2 = _frame_from_normal(nrm)
-        sig = 0.6 * math.sqrt(area / n)
+        sig = _SIGMA * math.sqrt(area / n)
         uv = np.stack([radius * (np.mod(phi, 2 * np.pi)), radius * np.arccos(np.clip(cz, -1, 1))], 1)
         tex = _Texture(rng, 2 * np.pi * radius, np.pi * radius, busy=3.0)
         self._add(label, np.asarray(centre, float) + radius * nrm, t1, t2,
@@ -325,8 +340,8 @@ class _Surfaces:
         circ = 2 * np.pi * radius
         nu, nv = max(3, round(circ / s)), max(1, round(height / s))
         gu, gv = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
-        gu = gu.ravel() + 0.5 + rng.uniform(-0.3, 0.3, gu.size)
-        gv = gv.ravel() + 0.5 + rng.uniform(-0.3, 0.3, gv.size)
+        gu = gu.ravel() + 0.5 + rng.uniform(-0.2, 0.2, gu.size)
+        gv = gv.ravel() + 0.5 + rng.uniform(-0.2, 0.2, gv.size)
         phi = 2 * np.pi * gu / nu
         z = z0 + gv * height / nv
         m = len(phi)
@@ -336,7 +351,7 @@ class _Surfaces:
         t1 = np.stack([-np.sin(phi), np.cos(phi), np.zeros(m)], 1)
         t2 = np.tile([0.0, 0.0, 1.0], (m, 1))
         uv = np.stack([radius * phi, z - z0], 1)
-        self._add(label, means, t1, t2, np.full(m, 0.6 * circ / nu), np.full(m, 0.6 * height / nv),
+        self._add(label, means, t1, t2, np.full(m, _SIGMA * circ / nu), np.full(m, _SIGMA * height / nv),
                   uv, _Texture(rng, circ, height, busy=2.0))
         if top:
             self.disk(label, (centre_xy[0], centre_xy[1], z0 + height), radius)
@@ -350,7 +365,7 @@ class _Surfaces:
         th = i * np.pi * (3 - 5**0.5) + rng.uniform(-0.05, 0.05, n)
         uv = np.stack([r * np.cos(th), r * np.sin(th)], 1)
         means = np.asarray(centre, float) + np.concatenate([uv, np.zeros((n, 1))], 1)
-        sig = 0.6 * math.sqrt(area / n)
+        sig = _SIGMA * math.sqrt(area / n)
         tex = _Texture(rng, 2 * radius, 2 * radius, busy=3.0)
         self._add(label, means, np.tile([1.0, 0, 0], (n, 1)), np.tile([0, 1.0, 0], (n, 1)),
                   np.full(n, sig), np.full(n, sig), uv + radius, tex)
@@ -360,7 +375,7 @@ class _Surfaces:
 
 
 def _place_objects(rng: np.random.Generator) -> list[dict]:
-    """Random, non-overlapping object layout in the ring between the camera circle and the walls."""
+    """Random, non-overlapping object layout between the camera ellipse and the walls."""
     hx, hy = ROOM_SIZE[0] / 2, ROOM_SIZE[1] / 2
     placed: list[dict] = []
 
@@ -462,7 +477,7 @@ def make_room(seed: int = 0, n_gaussians: int = 60_000, sh_degree: int = 1
 
     Each Gaussian's local axes are (tangent u, tangent v, normal): ``log_scales[:, 2]`` is the thin
     axis (5% of the in-plane sigma) and ``quats`` rotate local z onto the surface normal. In-plane
-    sigmas are 0.6 x the sample spacing (neighbours overlap). Opacities are sigmoid 0.9..0.99.
+    sigmas are 0.7 x the sample spacing (neighbours overlap). Opacities are sigmoid 0.9..0.99.
     Degree >= 1 SH hold a small per-surface view-dependent term (rendered colour changes by ~0.03-0.05)
     plus per-Gaussian noise.
 
@@ -502,7 +517,8 @@ def make_room(seed: int = 0, n_gaussians: int = 60_000, sh_degree: int = 1
     state = rng.bit_generator.state
     for _ in range(2):
         rng.bit_generator.state = state
-        surf = _Surfaces(rng, spacing, sh_k)
+        sh_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5EED, 1]))
+        surf = _Surfaces(rng, spacing, sh_k, sh_rng)
         surf.plane("wall_y-", (-hx, -hy, 0.0), (1, 0, 0), (0, 0, 1), X, Z)
         surf.plane("wall_x+", (hx, -hy, 0.0), (0, 1, 0), (0, 0, 1), Y, Z)
         surf.plane("wall_y+", (hx, hy, 0.0), (-1, 0, 0), (0, 0, 1), X, Z)
@@ -539,7 +555,7 @@ def make_room(seed: int = 0, n_gaussians: int = 60_000, sh_degree: int = 1
     if sh_k > 1:
         view = np.concatenate([np.broadcast_to(p["view"], (len(p["means"]),) + p["view"].shape)
                                for p in P])
-        sh[:, 1:] = view + rng.normal(0.0, 0.02, (n, sh_k - 1, 3))
+        sh[:, 1:] = view + sh_rng.normal(0.0, 0.02, (n, 15, 3))[:, : sh_k - 1]
         sh[:, 4:] *= 0.5  # degree 2-3 smaller still
     labels = np.concatenate([np.full(len(p["means"]), p["label"]) for p in P])
 
@@ -588,13 +604,22 @@ def _visible_np(points: np.ndarray, Rs: np.ndarray, ts: np.ndarray, fx, fy, cx, 
     vis = np.zeros(len(points), dtype=bool)
     v = len(Rs)
     fx, fy, cx, cy, w, h = (np.broadcast_to(np.asarray(a, float), (v,)) for a in (fx, fy, cx, cy, w, h))
-    pts = np.ascontiguousarray(points, dtype=np.float32)
+    # Columns as separate contiguous float32 arrays; elementwise products instead of a (N,3)@(3,3)
+    # matmul, which BLAS may spread over threads (slow on a shared, busy CPU).
+    px, py, pz = (np.ascontiguousarray(points[:, j], dtype=np.float32) for j in range(3))
     for i in range(v):
         K = np.array([[fx[i], 0.0, cx[i]], [0.0, fy[i], cy[i]], [0.0, 0.0, 1.0]])
-        q = pts @ (K @ Rs[i]).T.astype(np.float32) + (K @ ts[i]).astype(np.float32)
-        z = q[:, 2]
-        qx, qy = q[:, 0], q[:, 1]
-        vis |= (z > near) & (qx >= 0) & (qx < w[i] * z) & (qy >= 0) & (qy < h[i] * z)
+        M = (K @ Rs[i]).astype(np.float32)
+        b = (K @ ts[i]).astype(np.float32)
+        z = px * M[2, 0] + py * M[2, 1] + pz * M[2, 2] + b[2]
+        ok = z > near
+        qx = px * M[0, 0] + py * M[0, 1] + pz * M[0, 2] + b[0]
+        ok &= qx >= 0
+        ok &= qx < w[i] * z
+        qy = px * M[1, 0] + py * M[1, 1] + pz * M[1, 2] + b[1]
+        ok &= qy >= 0
+        ok &= qy < h[i] * z
+        vis |= ok
     return vis
 
 
@@ -778,7 +803,7 @@ def make_trajectories(meta: dict, overlap: float, seed: int = 0, n_views: int = 
 # partial ("trained") models
 # ----------------------------------------------------------------------------------------------
 def make_partial_model(scene: GaussianModel, cameras: list[Camera], seed: int, *,
-                       position_noise: float = 0.01, color_noise: float = 0.03,
+                       position_noise: float = 0.001, color_noise: float = 0.03,
                        opacity_noise: float = 0.3, drop_fraction: float = 0.05,
                        n_floaters: int = 300, scale_noise: float = 0.05,
                        return_index: bool = False):
@@ -787,30 +812,38 @@ def make_partial_model(scene: GaussianModel, cameras: list[Camera], seed: int, *
     Keeps the scene Gaussians visible from `cameras` (:func:`visible_mask`), drops a random
     `drop_fraction` of them, and perturbs each attribute independently:
 
-    * position: isotropic Gaussian noise with std ``position_noise * spacing`` where spacing is the
-      scene's typical in-plane Gaussian size, ``exp(mean(log max-scale)) / 0.6`` (~ the sample
-      spacing of make_room; 5 cm at 60k Gaussians) -- i.e. `position_noise` is a fraction of the
-      Gaussians' own size, NOT of the scene extent;
+    * position: isotropic Gaussian noise with std ``position_noise * extent``, extent = bounding-box
+      diagonal of the scene's means (meta['extent'], ~10.4 for make_room), so the default 0.001 is
+      ~1 cm, ~0.2 of the sample spacing. Measured on a 40k-Gaussian room (two training views, PSNR
+      against the scene, other noise at defaults): 0 -> ~30 dB, 0.001 -> 24-27 dB, 0.003 -> 19-22 dB;
+      0.01 (~10 cm, 2 x the spacing) dissolves the surfaces;
     * SH: DC + N(0, color_noise / C0) (so rendered colour moves by ~color_noise), higher bands
       + N(0, 0.5 * color_noise / C1);
     * opacity logits + N(0, opacity_noise); log-scales + N(0, scale_noise).
 
     Adds `n_floaters` small, random-coloured, semi-transparent (opacity 0.1-0.5) Gaussians in the
     cameras' view volume (random pixel of a random camera, at 15-85% of the median scene depth of
-    that camera). Returns the model (float32, scene's SH degree), or (model, index) with
-    `return_index`: index (M,) int64 = scene row of each Gaussian, -1 for floaters.
+    that camera), sigma 5-25% of the sample spacing.
+
+    Deterministic in (seed, the visible set): the visible set is mixed into the seed, so even the
+    same seed perturbs two different camera sets independently.
+    Returns the model (float32, the scene's SH degree), or (model, index) with `return_index`:
+    index (M,) int64 = scene row of each Gaussian, -1 for floaters.
     """
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0FFEE]))
     vis = visible_mask(scene, cameras).numpy()
     idx = np.flatnonzero(vis)
+    rng = np.random.default_rng(
+        np.random.SeedSequence([int(seed), 0xC0FFEE, zlib.crc32(idx.astype(np.int64).tobytes())]))
     idx = idx[rng.random(len(idx)) >= drop_fraction]
     sub = scene.subset(torch.from_numpy(idx)).detach().to(dtype=torch.float32)
     m = len(idx)
     k = sub.sh.shape[1]
 
     ls = scene.log_scales.detach().double()
-    spacing = float(torch.exp(ls.max(1).values.mean())) / 0.6 if len(scene) else 0.0
-    means = sub.means.numpy().astype(np.float64) + rng.normal(0.0, position_noise * spacing, (m, 3))
+    spacing = float(torch.exp(ls.max(1).values.mean())) / _SIGMA if len(scene) else 0.0
+    pts = scene.means.detach().double().numpy()
+    extent = float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(pts) else 0.0
+    means = sub.means.numpy().astype(np.float64) + rng.normal(0.0, position_noise * extent, (m, 3))
     sh = sub.sh.numpy().astype(np.float64)
     sh[:, 0] += rng.normal(0.0, color_noise / C0, (m, 3))
     if k > 1:
@@ -822,24 +855,28 @@ def make_partial_model(scene: GaussianModel, cameras: list[Camera], seed: int, *
     # floaters
     nf = int(n_floaters) if len(cameras) else 0
     if nf > 0:
-        pts = scene.means.detach().double().numpy()
         cam_i = rng.integers(0, len(cameras), nf)
-        med = np.empty(len(cameras))
+        # median depth of the scene seen by each camera (on a subsample of the visible means)
+        seen = pts[idx[:: max(1, len(idx) // 4000)]] if len(idx) else pts[:0]
+        med = np.ones(len(cameras))
         for j, c in enumerate(cameras):
-            pc = pts @ c.R.numpy().T + c.t.numpy()
-            z = pc[:, 2]
-            sel = vis & (z > 0.05)
-            med[j] = np.median(z[sel]) if sel.any() else 1.0
+            R, t = c.R.numpy(), c.t.numpy()
+            inside = _visible_np(seen, R[None], t[None], c.fx, c.fy, c.cx, c.cy, c.width, c.height)
+            z = seen[inside] @ R[2] + t[2] if inside.any() else np.ones(1)
+            med[j] = float(np.median(z))
+        us = rng.uniform(0.0, 1.0, (nf, 2))
+        depth = med[cam_i] * rng.uniform(0.15, 0.85, nf)
         fm = np.empty((nf, 3))
-        for j in range(nf):
-            c = cameras[cam_i[j]]
-            uv = np.array([rng.uniform(0, c.width), rng.uniform(0, c.height)])
-            depth = med[cam_i[j]] * rng.uniform(0.15, 0.85)
-            fm[j] = c.unproject(torch.from_numpy(uv[None]), torch.tensor([depth])).numpy()[0]
+        for j in np.unique(cam_i):
+            c = cameras[j]
+            sel = cam_i == j
+            uv = torch.from_numpy(us[sel] * np.array([c.width, c.height], dtype=np.float64))
+            fm[sel] = c.unproject(uv, torch.from_numpy(depth[sel])).numpy()
         fq = _normalize(rng.standard_normal((nf, 4)))
         fq *= np.where(fq[:, :1] < 0, -1.0, 1.0)
-        fs = np.log(spacing * np.exp(rng.uniform(np.log(0.1), np.log(0.6), (nf, 3))))
-        fo = np.log(1 / rng.uniform(0.1, 0.5, nf) - 1) * -1.0
+        fs = np.log(spacing) + rng.uniform(np.log(0.05), np.log(0.25), (nf, 3))
+        p = rng.uniform(0.1, 0.5, nf)
+        fo = np.log(p / (1 - p))
         fsh = np.zeros((nf, k, 3))
         fsh[:, 0] = (rng.uniform(0.0, 1.0, (nf, 3)) - 0.5) / C0
         means = np.concatenate([means, fm])

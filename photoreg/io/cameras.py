@@ -80,8 +80,9 @@ def _matrix(path, where: str, value, key: str, shape: tuple[int, ...]) -> np.nda
 
 
 def _check_rotation(path, where: str, R: np.ndarray, what: str = "rotation") -> None:
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > _ORTHO_TOL:
+    with np.errstate(all="ignore"):
+        err = np.abs(R.T @ R - np.eye(3)).max()
+    if not err <= _ORTHO_TOL:
         raise InputError(path, f"{where}: {what} is not orthonormal (|R^T R - I| = {err:.2g} "
                                f"> {_ORTHO_TOL:g})")
     if np.linalg.det(R) < 0:
@@ -193,7 +194,7 @@ _NON_PINHOLE = {"OPENCV_FISHEYE", "EQUIRECTANGULAR", "FISHEYE", "FISHEYE624"}
 
 
 def _image_size(path, frame_path: str | None) -> tuple[int, int] | None:
-    if not frame_path:
+    if not frame_path or not isinstance(frame_path, str):
         return None
     base = Path(path).parent / frame_path
     candidates = [base] if base.suffix else []
@@ -513,7 +514,7 @@ def _find_colmap(path: Path) -> tuple[Path, Path] | None:
 
 
 def read_colmap_model(path) -> list[Camera]:
-    """Cameras of a COLMAP sparse model (a directory, or its cameras/images file), sorted by name."""
+    """Cameras of a COLMAP sparse model (a directory or its cameras/images file), by name."""
     path = Path(path)
     if path.is_dir():
         found = _find_colmap(path)
@@ -549,11 +550,13 @@ def read_colmap_model(path) -> list[Camera]:
         t = np.array(im.tvec, dtype=np.float64)
         if not (np.isfinite(q).all() and np.isfinite(t).all()):
             raise InputError(img_file, f"{where}: non-finite pose")
-        qn = np.linalg.norm(q)
-        if qn < 1e-12:
-            raise InputError(img_file, f"{where}: zero quaternion")
+        qn = math.hypot(*q)
+        if not 1e-12 < qn < math.inf:
+            raise InputError(img_file, f"{where}: zero or overflowing quaternion")
         R = _qvec_to_rotmat(q / qn)  # world-to-camera
-        cams.append(_make_camera(img_file, where, R_c2w=R.T.copy(), center=-R.T @ t, fx=c.fx,
+        with np.errstate(all="ignore"):
+            center = -R.T @ t
+        cams.append(_make_camera(img_file, where, R_c2w=R.T.copy(), center=center, fx=c.fx,
                                  fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height,
                                  name=im.name))
     return cams

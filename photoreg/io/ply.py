@@ -188,16 +188,35 @@ class _Columns:
         self.table = table  # structured (N,) array (binary, mixed types)
         self.kinds = kinds  # declared kind of each column (used for ascii)
 
-    def float32(self, names: list[str]) -> np.ndarray:
-        """(N, len(names)) native float32 array."""
+    def fill(self, out: np.ndarray, names: list[str]) -> np.ndarray:
+        """Copy the named columns into `out` (N, ...) whose trailing axes flatten to len(names).
+
+        `out` may be a strided view (e.g. a transposed slice of the SH array); values are cast
+        to its type.  Consecutive columns of a homogeneous table are copied as one block.
+        """
+        n = out.shape[0]
+        tail = out.shape[1:]
         with np.errstate(over="ignore", invalid="ignore"):
             if self.matrix is not None:
-                idx = [self.index[n] for n in names]
-                return np.ascontiguousarray(self.matrix[:, idx]).astype(np.float32, copy=False)
-            out = np.empty((len(self.table), len(names)), dtype=np.float32)
-            for j, n in enumerate(names):
-                out[:, j] = self.table[n]
-            return out
+                idx = [self.index[nm] for nm in names]
+                a = idx[0]
+                if idx == list(range(a, a + len(idx))):
+                    src = self.matrix[:, a:a + len(idx)]
+                else:
+                    src = self.matrix[:, idx]
+                out[...] = src.reshape((n, *tail))
+            else:
+                for j, nm in enumerate(names):
+                    out[(slice(None), *np.unravel_index(j, tail))] = self.table[nm]
+        return out
+
+    def float32(self, names: list[str]) -> np.ndarray:
+        """(N, len(names)) fresh native float32 array."""
+        return self.fill(np.empty((self.rows, len(names)), dtype=np.float32), names)
+
+    @property
+    def rows(self) -> int:
+        return len(self.matrix) if self.matrix is not None else len(self.table)
 
     def native(self, name: str) -> np.ndarray:
         """One column as a fresh 1-D array with its declared type, native byte order."""
@@ -385,10 +404,10 @@ def read_ply(path) -> GaussianModel:
 
     try:
         means = cols.float32(["x", "y", "z"])
-        sh_names = [f"f_dc_{c}" for c in range(3)]
-        for kk in range(1, k):
-            sh_names += [f"f_rest_{c * (k - 1) + kk - 1}" for c in range(3)]
-        sh = cols.float32(sh_names).reshape(-1, k, 3)
+        sh = np.empty((cols.rows, k, 3), dtype=np.float32)
+        cols.fill(sh[:, 0, :], [f"f_dc_{c}" for c in range(3)])
+        if k > 1:  # f_rest is channel-major: f_rest[c * (k-1) + j - 1] -> sh[:, j, c]
+            cols.fill(sh[:, 1:, :].transpose(0, 2, 1), [f"f_rest_{i}" for i in range(3 * (k - 1))])
         opacity = cols.float32(["opacity"]).reshape(-1)
         log_scales = cols.float32(["scale_0", "scale_1", "scale_2"])
         quats = _normalise_quats(cols.float32(["rot_0", "rot_1", "rot_2", "rot_3"]))
@@ -408,7 +427,10 @@ def read_ply(path) -> GaussianModel:
 
 
 def _normalise_quats(q: np.ndarray) -> np.ndarray:
-    """Normalise, in place, the rows whose norm is off 1 by more than 1e-6 (zero/non-finite kept)."""
+    """Normalise in place the rows whose norm is off 1 by more than 1e-6.
+
+    Zero-norm and non-finite rows are left as they are (validation reports them).
+    """
     if len(q) == 0:
         return q
     norm = np.sqrt(np.einsum("ij,ij->i", q, q, dtype=np.float64))
@@ -445,7 +467,8 @@ def atomic_write(path, mode: str = "wb"):
     try:
         fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
     except FileNotFoundError:
-        raise InputError(path, f"cannot write: directory {str(directory)!r} does not exist") from None
+        raise InputError(path, f"cannot write: directory {str(directory)!r} does not "
+                               f"exist") from None
     except OSError as e:
         raise InputError(path, f"cannot write: {e.strerror or e}") from None
     try:
@@ -536,7 +559,7 @@ def write_ply(model: GaussianModel, path) -> None:
     for name, arr in model.extras.items():
         if name in ("nx", "ny", "nz"):
             continue
-        if name in standard:
+        if name in standard or name in _STANDARD_NON_EXTRA or _F_REST.fullmatch(name):
             raise InputError(path, f"extra property {name!r} clashes with a standard 3DGS field")
         kind, arr = _extra_kind(path, name, arr, n)
         fields.append((name, kind))

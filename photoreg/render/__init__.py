@@ -61,6 +61,8 @@ def render(model: GaussianModel, camera: Camera, *, width: int | None = None, he
         rgb, depth_acc, alpha = gsplat_backend.render_gsplat(model, camera, background=background, near=near)
     else:
         p = project(model.means, model.quats, model.log_scales, model.opacity_logits, model.sh, camera, near=near)
+        if background is not None:  # lists/tuples/arrays too: the numba compositor needs a tensor
+            background = torch.as_tensor(background, dtype=p.means2d.dtype, device=p.means2d.device)
         composite = {"torch": composite_tiled, "dense": composite_dense}.get(backend) or _numba_composite()
         if composite is None:
             raise RuntimeError("numba backend unavailable")

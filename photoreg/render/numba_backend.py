@@ -20,19 +20,24 @@ Pipeline (gsplat-like):
    deterministic pass then sums them into per-Gaussian gradients.
 
 No per-pixel autograd graph is built: :class:`CompositeFunction` is a ``torch.autograd.Function``
-with the explicit backward.  Kernels are compiled lazily for float32 and float64 inputs (float64 is
-what gradcheck uses) and cached on disk (``cache=True``).  Internally the per-pixel arithmetic is
-done in float64 scalars for both input types; outputs and gradients come back in the input dtype.
+with the explicit backward.  The kernels work on float64 arrays only (inputs are converted; the
+per-pixel arithmetic is float64 whatever the input dtype), so they are compiled once, and cached on
+disk (``cache=True``; the first call in a fresh checkout compiles for ~15-30 s, later processes load
+the cache in about a second).  Outputs and gradients come back in the input dtype: float64 if any
+float input is float64, else float32.
 """
 from __future__ import annotations
 
 import math
 
+import contextlib
+
+import numba
 import numpy as np
 import torch
 from numba import njit, prange
 
-__all__ = ["composite", "CompositeFunction", "bin_gaussians", "warmup", "TILE_SIZE"]
+__all__ = ["composite", "CompositeFunction", "bin_gaussians", "depth_order", "warmup", "TILE_SIZE"]
 
 TILE_SIZE = 16
 ALPHA_MIN = 1.0 / 255.0
@@ -44,22 +49,28 @@ T_EPS = 1e-4
 # numba kernels
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
-def _bin_kernel(means, radii, order, tiles_x, tiles_y, tile):
-    """Counting sort of (tile, depth-rank) intersection entries.
+@njit(parallel=True, cache=True)
+def _bin_kernel(means, radii, tiles_x, tiles_y, tile, n_chunks):
+    """Stable counting sort of the (tile, Gaussian) intersection entries, in parallel chunks.
 
-    ``order`` is the depth order (front to back) of the Gaussians.  Returns ``offsets``
-    (n_tiles + 1,) int64 and ``ids`` (M,) int32 such that the Gaussians of tile t are
-    ``ids[offsets[t]:offsets[t+1]]`` front to back.  Tile ``t = ty * tiles_x + tx``.
+    The Gaussians must already be in depth order (index = depth rank).  Returns
+
+    * ``offsets`` (n_tiles + 1,) int64 and ``ids`` (M,) int32: the Gaussians of tile t, front to
+      back, are ``ids[offsets[t]:offsets[t+1]]`` (tile ``t = ty * tiles_x + tx``), ascending;
+    * ``slot`` (M,) int64: for each (tile-major) entry its position in the Gaussian-major layout,
+      where Gaussian k owns slots ``goff[k]:goff[k+1]``;
+    * ``goff`` (N + 1,) int64.
+
+    The result does not depend on ``n_chunks``.
     """
     n = means.shape[0]
     n_tiles = tiles_x * tiles_y
-    rect = np.zeros((n, 4), np.int64)  # x0, x1, y0, y1 (half-open)
-    counts = np.zeros(n_tiles + 1, np.int64)
-    for g in range(n):
-        r = float(radii[g])
-        mx = float(means[g, 0])
-        my = float(means[g, 1])
+    rect = np.zeros((n, 4), np.int64)  # per depth rank: x0, x1, y0, y1 (half-open)
+    ntk = np.zeros(n, np.int64)
+    for k in prange(n):
+        r = float(radii[k])
+        mx = float(means[k, 0])
+        my = float(means[k, 1])
         if not (r > 0.0) or not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(r)):
             continue
         # tile tx takes part iff  mx - r < tile*(tx+1)  and  mx + r > tile*tx
@@ -73,49 +84,123 @@ def _bin_kernel(means, radii, order, tiles_x, tiles_y, tile):
         y1 = int(min(max(fy1, 0.0), float(tiles_y)))
         if x1 <= x0 or y1 <= y0:
             continue
-        rect[g, 0] = x0
-        rect[g, 1] = x1
-        rect[g, 2] = y0
-        rect[g, 3] = y1
-        for ty in range(y0, y1):
-            for tx in range(x0, x1):
-                counts[ty * tiles_x + tx + 1] += 1
-    for t in range(n_tiles):
-        counts[t + 1] += counts[t]
-    offsets = counts
-    cursor = offsets[:n_tiles].copy()
-    ids = np.empty(offsets[n_tiles], np.int32)
+        rect[k, 0] = x0
+        rect[k, 1] = x1
+        rect[k, 2] = y0
+        rect[k, 3] = y1
+        ntk[k] = (x1 - x0) * (y1 - y0)
+    goff = np.zeros(n + 1, np.int64)
     for k in range(n):
-        g = order[k]
-        for ty in range(rect[g, 2], rect[g, 3]):
-            for tx in range(rect[g, 0], rect[g, 1]):
-                t = ty * tiles_x + tx
-                ids[cursor[t]] = g
-                cursor[t] += 1
-    return offsets, ids
-
-
-@njit(cache=True)
-def _gather(means, conics, colors, opacities, depths, ids, start, end):
-    cnt = end - start
-    loc = np.empty((cnt, 10), np.float64)
-    for k in range(cnt):
-        g = ids[start + k]
-        loc[k, 0] = means[g, 0]
-        loc[k, 1] = means[g, 1]
-        loc[k, 2] = conics[g, 0]
-        loc[k, 3] = conics[g, 1]
-        loc[k, 4] = conics[g, 2]
-        loc[k, 5] = colors[g, 0]
-        loc[k, 6] = colors[g, 1]
-        loc[k, 7] = colors[g, 2]
-        loc[k, 8] = opacities[g]
-        loc[k, 9] = depths[g]
-    return loc
+        goff[k + 1] = goff[k] + ntk[k]
+    chunk = (n + n_chunks - 1) // n_chunks
+    hist = np.zeros((n_chunks, n_tiles), np.int64)
+    for ch in prange(n_chunks):
+        for k in range(ch * chunk, min(n, (ch + 1) * chunk)):
+            for ty in range(rect[k, 2], rect[k, 3]):
+                for tx in range(rect[k, 0], rect[k, 1]):
+                    hist[ch, ty * tiles_x + tx] += 1
+    offsets = np.zeros(n_tiles + 1, np.int64)
+    base = np.empty((n_chunks, n_tiles), np.int64)
+    for t in range(n_tiles):
+        acc = offsets[t]
+        for ch in range(n_chunks):
+            base[ch, t] = acc
+            acc += hist[ch, t]
+        offsets[t + 1] = acc
+    m_total = offsets[n_tiles]
+    ids = np.empty(m_total, np.int32)
+    slot = np.empty(m_total, np.int64)
+    for ch in prange(n_chunks):
+        cur = base[ch].copy()
+        for k in range(ch * chunk, min(n, (ch + 1) * chunk)):
+            s = goff[k]
+            for ty in range(rect[k, 2], rect[k, 3]):
+                for tx in range(rect[k, 0], rect[k, 1]):
+                    t = ty * tiles_x + tx
+                    e = cur[t]
+                    ids[e] = k
+                    slot[e] = s
+                    s += 1
+                    cur[t] = e + 1
+    return offsets, ids, slot, goff
 
 
 @njit(parallel=True, cache=True)
-def _forward_kernel(means, conics, colors, opacities, depths, background, offsets, ids,
+def _extent_kernel(conics, opacities):
+    """Per Gaussian: (hx, hy, smax, det).  alpha >= 1/255 needs sigma <= ln(255 o) = smax (kept
+    with a small margin); for a positive definite conic that region is an ellipse whose
+    half-extents in x and y are hx, hy (det = a c - b^2 > 0).  Other conics get infinite extents
+    and det = -1 (the whole tile is scanned).
+    Opacities below 1/255 never reach the alpha threshold: smax = -1 marks them."""
+    n = conics.shape[0]
+    ext = np.empty((n, 4), np.float64)
+    for g in prange(n):
+        o = float(opacities[g])
+        a = float(conics[g, 0])
+        b = float(conics[g, 1])
+        c = float(conics[g, 2])
+        if not (o >= ALPHA_MIN):
+            ext[g, 0] = 0.0
+            ext[g, 1] = 0.0
+            ext[g, 2] = -1.0
+            ext[g, 3] = 0.0
+            continue
+        smax = math.log(o / ALPHA_MIN)
+        smax = smax + 1e-6 + 1e-9 * abs(smax)
+        det = a * c - b * b
+        if a > 0.0 and c > 0.0 and det > 0.0:
+            hx = math.sqrt(2.0 * smax * c / det)
+            hy = math.sqrt(2.0 * smax * a / det)
+        else:
+            hx = np.inf
+            hy = np.inf
+            det = -1.0
+        ext[g, 0] = hx
+        ext[g, 1] = hy
+        ext[g, 2] = smax
+        ext[g, 3] = det
+    return ext
+
+
+@njit(cache=True)
+def _pixel_box(mx, my, hx, hy, i0, i1, j0, j1):
+    """Pixel rows [r0, r1) and columns [q0, q1) of the tile [i0,i1)x[j0,j1) that can see the
+    Gaussian (one pixel of slack on each side)."""
+    if not (hx < 1e15 and hy < 1e15 and abs(mx) < 1e15 and abs(my) < 1e15):
+        return i0, i1, j0, j1
+    q0 = max(float(j0), math.floor(mx - hx - 1.0))
+    q1 = min(float(j1), math.ceil(mx + hx + 1.0))
+    r0 = max(float(i0), math.floor(my - hy - 1.0))
+    r1 = min(float(i1), math.ceil(my + hy + 1.0))
+    if q1 <= q0 or r1 <= r0:
+        return i0, i0, j0, j0
+    return int(r0), int(r1), int(q0), int(q1)
+
+
+@njit(cache=True)
+def _row_span(dy, mx, ca, cb, det, smax, q0, q1):
+    """Columns [lo, hi) of [q0, q1) where sigma <= smax can hold on a row at offset dy (one pixel
+    of slack each side); the whole range if the conic is not positive definite."""
+    if det <= 0.0:
+        return q0, q1
+    disc = 2.0 * ca * smax - det * dy * dy
+    if disc < 0.0:
+        return q0, q0
+    sq = math.sqrt(disc)
+    # dx = px - mx in [(-b dy - sq)/a, (-b dy + sq)/a];  column j has px = j + 0.5
+    x_lo = mx + (-cb * dy - sq) / ca - 0.5
+    x_hi = mx + (-cb * dy + sq) / ca - 0.5
+    if not (abs(x_lo) < 1e15 and abs(x_hi) < 1e15):
+        return q0, q1
+    lo = max(float(q0), math.floor(x_lo) - 1.0)
+    hi = min(float(q1), math.ceil(x_hi) + 2.0)
+    if hi <= lo:
+        return q0, q0
+    return int(lo), int(hi)
+
+
+@njit(parallel=True, cache=True)
+def _forward_kernel(means, conics, colors, opacities, depths, background, offsets, ids, ext,
                     width, height, tiles_x, tiles_y, tile, rgb, depth_out, t_final, last):
     n_tiles = tiles_x * tiles_y
     bg0 = float(background[0])
@@ -126,54 +211,87 @@ def _forward_kernel(means, conics, colors, opacities, depths, background, offset
         tx = t - ty * tiles_x
         start = offsets[t]
         end = offsets[t + 1]
-        loc = _gather(means, conics, colors, opacities, depths, ids, start, end)
-        cnt = end - start
         i0 = ty * tile
         i1 = min(height, i0 + tile)
         j0 = tx * tile
         j1 = min(width, j0 + tile)
-        for i in range(i0, i1):
-            py = i + 0.5
-            for j in range(j0, j1):
-                px = j + 0.5
-                T = 1.0
-                c0 = 0.0
-                c1 = 0.0
-                c2 = 0.0
-                dd = 0.0
-                lk = -1
-                for k in range(cnt):
-                    dx = px - loc[k, 0]
-                    dy = py - loc[k, 1]
-                    sigma = 0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) + loc[k, 3] * dx * dy
-                    if sigma < 0.0:
+        tw = j1 - j0
+        npix = (i1 - i0) * tw
+        T = np.ones(npix, np.float64)
+        C = np.zeros((npix, 4), np.float64)  # r, g, b, depth
+        lk = np.full(npix, -1, np.int32)
+        done = np.zeros(npix, np.bool_)
+        n_done = 0
+        for k in range(end - start):
+            g = ids[start + k]
+            smax = ext[g, 2]
+            if smax < 0.0:
+                continue
+            mx = float(means[g, 0])
+            my = float(means[g, 1])
+            r0, r1, q0, q1 = _pixel_box(mx, my, ext[g, 0], ext[g, 1], i0, i1, j0, j1)
+            if r1 <= r0:
+                continue
+            ca = float(conics[g, 0])
+            cb = float(conics[g, 1])
+            cc = float(conics[g, 2])
+            o = float(opacities[g])
+            cr = float(colors[g, 0])
+            cg = float(colors[g, 1])
+            cbl = float(colors[g, 2])
+            z = float(depths[g])
+            det = ext[g, 3]
+            for i in range(r0, r1):
+                dy = (i + 0.5) - my
+                base = (i - i0) * tw - j0
+                s0, s1 = _row_span(dy, mx, ca, cb, det, smax, q0, q1)
+                for j in range(s0, s1):
+                    p = base + j
+                    if done[p]:
                         continue
-                    alpha = min(ALPHA_MAX, loc[k, 8] * math.exp(-sigma))
+                    dx = (j + 0.5) - mx
+                    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0.0 or sigma > smax:
+                        continue
+                    alpha = min(ALPHA_MAX, o * math.exp(-sigma))
                     if alpha < ALPHA_MIN:
                         continue
-                    next_t = T * (1.0 - alpha)
+                    Tp = T[p]
+                    next_t = Tp * (1.0 - alpha)
                     if next_t <= T_EPS:
-                        break
-                    w = alpha * T
-                    c0 += w * loc[k, 5]
-                    c1 += w * loc[k, 6]
-                    c2 += w * loc[k, 7]
-                    dd += w * loc[k, 9]
-                    T = next_t
-                    lk = k
-                rgb[i, j, 0] = c0 + T * bg0
-                rgb[i, j, 1] = c1 + T * bg1
-                rgb[i, j, 2] = c2 + T * bg2
-                depth_out[i, j] = dd
-                t_final[i, j] = T
-                last[i, j] = lk
+                        done[p] = True
+                        n_done += 1
+                        continue
+                    w = alpha * Tp
+                    C[p, 0] += w * cr
+                    C[p, 1] += w * cg
+                    C[p, 2] += w * cbl
+                    C[p, 3] += w * z
+                    T[p] = next_t
+                    lk[p] = k
+            if n_done == npix:
+                break
+        for i in range(i0, i1):
+            for j in range(j0, j1):
+                p = (i - i0) * tw + (j - j0)
+                Tp = T[p]
+                rgb[i, j, 0] = C[p, 0] + Tp * bg0
+                rgb[i, j, 1] = C[p, 1] + Tp * bg1
+                rgb[i, j, 2] = C[p, 2] + Tp * bg2
+                depth_out[i, j] = C[p, 3]
+                t_final[i, j] = Tp
+                last[i, j] = lk[p]
 
 
 @njit(parallel=True, cache=True)
-def _backward_kernel(means, conics, colors, opacities, depths, background, offsets, ids,
+def _backward_kernel(means, conics, colors, opacities, depths, background, offsets, ids, slot, ext,
                      width, height, tiles_x, tiles_y, tile, t_final, last,
                      g_rgb, g_depth, g_alpha, entry_grad):
-    """Per intersection entry gradients: entry_grad[e] = d/d(mx, my, a, b, c, r, g, b, o, z)."""
+    """Per intersection entry gradients, entry_grad[slot[e]] = dL/d(mx, my, a, b, c, r, g, b, o, z)
+    for tile-major entry e (stored in the Gaussian-major layout, see _bin_kernel).
+
+    entry_grad must be zero-initialised.  Walks each tile's list back to front from the last
+    composited entry; per pixel the transmittance before a Gaussian is recovered by division."""
     n_tiles = tiles_x * tiles_y
     bg0 = float(background[0])
     bg1 = float(background[1])
@@ -182,88 +300,130 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
         ty = t // tiles_x
         tx = t - ty * tiles_x
         start = offsets[t]
-        end = offsets[t + 1]
-        cnt = end - start
-        if cnt == 0:
-            continue
-        loc = _gather(means, conics, colors, opacities, depths, ids, start, end)
-        lg = np.zeros((cnt, 10), np.float64)
         i0 = ty * tile
         i1 = min(height, i0 + tile)
         j0 = tx * tile
         j1 = min(width, j0 + tile)
+        tw = j1 - j0
+        npix = (i1 - i0) * tw
+        T = np.empty(npix, np.float64)
+        A = np.zeros((npix, 4), np.float64)  # colour and depth accumulated behind (incl. bg)
+        G = np.empty((npix, 5), np.float64)  # dL/d(r, g, b, depth, alpha) and T_final
+        TF = np.empty(npix, np.float64)
+        lk = np.empty(npix, np.int32)
+        kmax = -1
         for i in range(i0, i1):
-            py = i + 0.5
             for j in range(j0, j1):
-                lk = last[i, j]
-                if lk < 0:
-                    continue
-                px = j + 0.5
+                p = (i - i0) * tw + (j - j0)
                 tf = float(t_final[i, j])
-                gc0 = float(g_rgb[i, j, 0])
-                gc1 = float(g_rgb[i, j, 1])
-                gc2 = float(g_rgb[i, j, 2])
-                gd = float(g_depth[i, j])
-                ga = float(g_alpha[i, j])
-                T = tf
-                # colour / depth accumulated behind the current Gaussian (incl. background)
-                a0 = tf * bg0
-                a1 = tf * bg1
-                a2 = tf * bg2
-                ad = 0.0
-                for k in range(lk, -1, -1):
-                    dx = px - loc[k, 0]
-                    dy = py - loc[k, 1]
-                    sigma = 0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) + loc[k, 3] * dx * dy
-                    if sigma < 0.0:
+                T[p] = tf
+                TF[p] = tf
+                A[p, 0] = tf * bg0
+                A[p, 1] = tf * bg1
+                A[p, 2] = tf * bg2
+                G[p, 0] = g_rgb[i, j, 0]
+                G[p, 1] = g_rgb[i, j, 1]
+                G[p, 2] = g_rgb[i, j, 2]
+                G[p, 3] = g_depth[i, j]
+                G[p, 4] = g_alpha[i, j]
+                lk[p] = last[i, j]
+                kmax = max(kmax, last[i, j])
+        for k in range(kmax, -1, -1):
+            g = ids[start + k]
+            smax = ext[g, 2]
+            if smax < 0.0:
+                continue
+            mx = float(means[g, 0])
+            my = float(means[g, 1])
+            r0, r1, q0, q1 = _pixel_box(mx, my, ext[g, 0], ext[g, 1], i0, i1, j0, j1)
+            if r1 <= r0:
+                continue
+            ca = float(conics[g, 0])
+            cb = float(conics[g, 1])
+            cc = float(conics[g, 2])
+            o = float(opacities[g])
+            cr = float(colors[g, 0])
+            cg = float(colors[g, 1])
+            cbl = float(colors[g, 2])
+            z = float(depths[g])
+            v_mx = 0.0
+            v_my = 0.0
+            v_a = 0.0
+            v_b = 0.0
+            v_c = 0.0
+            v_r = 0.0
+            v_g = 0.0
+            v_bl = 0.0
+            v_o = 0.0
+            v_z = 0.0
+            det = ext[g, 3]
+            for i in range(r0, r1):
+                dy = (i + 0.5) - my
+                base = (i - i0) * tw - j0
+                s0, s1 = _row_span(dy, mx, ca, cb, det, smax, q0, q1)
+                for j in range(s0, s1):
+                    p = base + j
+                    if lk[p] < k:
+                        continue
+                    dx = (j + 0.5) - mx
+                    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0.0 or sigma > smax:
                         continue
                     vis = math.exp(-sigma)
-                    og = loc[k, 8] * vis
+                    og = o * vis
                     alpha = min(ALPHA_MAX, og)
                     if alpha < ALPHA_MIN:
                         continue
                     ra = 1.0 / (1.0 - alpha)
-                    Tk = T * ra
+                    Tk = T[p] * ra
                     w = alpha * Tk
-                    cr = loc[k, 5]
-                    cg = loc[k, 6]
-                    cb = loc[k, 7]
-                    z = loc[k, 9]
-                    lg[k, 5] += w * gc0
-                    lg[k, 6] += w * gc1
-                    lg[k, 7] += w * gc2
-                    lg[k, 9] += w * gd
-                    v_alpha = (gc0 * (Tk * cr - a0 * ra) + gc1 * (Tk * cg - a1 * ra)
-                               + gc2 * (Tk * cb - a2 * ra) + gd * (Tk * z - ad * ra)
-                               + ga * tf * ra)
-                    a0 += w * cr
-                    a1 += w * cg
-                    a2 += w * cb
-                    ad += w * z
-                    T = Tk
+                    gc0 = G[p, 0]
+                    gc1 = G[p, 1]
+                    gc2 = G[p, 2]
+                    gd = G[p, 3]
+                    v_r += w * gc0
+                    v_g += w * gc1
+                    v_bl += w * gc2
+                    v_z += w * gd
+                    v_alpha = (gc0 * (Tk * cr - A[p, 0] * ra) + gc1 * (Tk * cg - A[p, 1] * ra)
+                               + gc2 * (Tk * cbl - A[p, 2] * ra) + gd * (Tk * z - A[p, 3] * ra)
+                               + G[p, 4] * TF[p] * ra)
+                    A[p, 0] += w * cr
+                    A[p, 1] += w * cg
+                    A[p, 2] += w * cbl
+                    A[p, 3] += w * z
+                    T[p] = Tk
                     if og <= ALPHA_MAX:  # not clamped
-                        lg[k, 8] += vis * v_alpha
+                        v_o += vis * v_alpha
                         v_sigma = -og * v_alpha
-                        ca = loc[k, 2]
-                        cbb = loc[k, 3]
-                        cc = loc[k, 4]
-                        lg[k, 0] -= v_sigma * (ca * dx + cbb * dy)
-                        lg[k, 1] -= v_sigma * (cbb * dx + cc * dy)
-                        lg[k, 2] += 0.5 * v_sigma * dx * dx
-                        lg[k, 3] += v_sigma * dx * dy
-                        lg[k, 4] += 0.5 * v_sigma * dy * dy
-        for k in range(cnt):
-            for q in range(10):
-                entry_grad[start + k, q] = lg[k, q]
+                        v_mx -= v_sigma * (ca * dx + cb * dy)
+                        v_my -= v_sigma * (cb * dx + cc * dy)
+                        v_a += 0.5 * v_sigma * dx * dx
+                        v_b += v_sigma * dx * dy
+                        v_c += 0.5 * v_sigma * dy * dy
+            e = slot[start + k]
+            entry_grad[e, 0] = v_mx
+            entry_grad[e, 1] = v_my
+            entry_grad[e, 2] = v_a
+            entry_grad[e, 3] = v_b
+            entry_grad[e, 4] = v_c
+            entry_grad[e, 5] = v_r
+            entry_grad[e, 6] = v_g
+            entry_grad[e, 7] = v_bl
+            entry_grad[e, 8] = v_o
+            entry_grad[e, 9] = v_z
 
 
-@njit(cache=True)
-def _scatter_kernel(entry_grad, ids, n):
+
+@njit(parallel=True, cache=True)
+def _scatter_kernel(entry_grad, goff, n):
+    """Per-Gaussian gradients: segmented sums of the Gaussian-major entry gradients (fixed order,
+    so the result is deterministic)."""
     out = np.zeros((n, 10), np.float64)
-    for e in range(ids.shape[0]):
-        g = ids[e]
-        for q in range(10):
-            out[g, q] += entry_grad[e, q]
+    for k in prange(n):
+        for s in range(goff[k], goff[k + 1]):
+            for q in range(10):
+                out[k, q] += entry_grad[s, q]
     return out
 
 
@@ -276,19 +436,60 @@ def _np(x, dtype):
     return np.ascontiguousarray(x.detach().to(device="cpu", dtype=tdt).numpy())
 
 
-def bin_gaussians(means2d, radii, depths, width, height, tile=TILE_SIZE):
-    """Tile binning.  Arguments are numpy arrays; returns (offsets, ids, tiles_x, tiles_y).
+def depth_order(depths):
+    """Front-to-back order: argsort of depth ascending, ties broken by index (= a stable sort),
+    NaN depths last.
 
-    Gaussians with ``radius <= 0`` (or non-finite mean / radius) are skipped.  Within a tile the
-    Gaussians are ordered by depth ascending, ties by index (stable sort).
+    When the depths are float32 values (also float32 values held in float64), (depth, index) is
+    packed into one unique int64 key, so numpy's fast unstable sort gives the stable order."""
+    d = np.asarray(depths)
+    n = d.shape[0]
+    if n < 2:
+        return np.arange(n, dtype=np.int64)
+    d32 = d.astype(np.float32)
+    if d.dtype == np.float32 or np.array_equal(d32, d, equal_nan=True):
+        d32 = d32 + np.float32(0.0)  # -0.0 -> +0.0
+        bits = d32.view(np.int32).astype(np.int64)
+        bits = np.where(bits < 0, bits ^ 0x7FFFFFFF, bits)  # order-preserving for negatives
+        bits = np.where(np.isnan(d32), np.int64(0x7FFFFFFF), bits)
+        return np.argsort((bits << 32) | np.arange(n, dtype=np.int64))
+    return np.argsort(d, kind="stable").astype(np.int64)
+
+
+def bin_gaussians(means2d, radii, width, height, tile=TILE_SIZE):
+    """Tile binning of numpy float64 arrays of Gaussians already sorted front to back.
+
+    Returns a dict with ``offsets`` (n_tiles+1,), ``ids`` (M,): tile t's Gaussians, front to back,
+    are ``ids[offsets[t]:offsets[t+1]]`` (t = ty * tiles_x + tx); ``slot`` (M,) and ``goff``
+    (N+1,): the Gaussian-major layout used for the gradients; ``tiles_x``, ``tiles_y``.
+
+    Gaussians with ``radius <= 0`` (or non-finite mean / radius) are skipped.  A Gaussian takes
+    part in tile (tx, ty) iff its footprint ``[mean - radius, mean + radius]^2`` overlaps the
+    tile's open square ``(tile*tx, tile*(tx+1)) x (tile*ty, tile*(ty+1))``.
     """
     tiles_x = (int(width) + tile - 1) // tile
     tiles_y = (int(height) + tile - 1) // tile
-    d = np.asarray(depths)
-    # NaN depths sort last (numpy); stable so ties keep index order
-    order = np.argsort(d, kind="stable").astype(np.int64)
-    offsets, ids = _bin_kernel(means2d, radii, order, tiles_x, tiles_y, tile)
-    return offsets, ids, tiles_x, tiles_y
+    offsets, ids, slot, goff = _bin_kernel(means2d, radii, tiles_x, tiles_y, tile, _N_CHUNKS)
+    return dict(offsets=offsets, ids=ids, slot=slot, goff=goff, tiles_x=tiles_x, tiles_y=tiles_y)
+
+
+_N_CHUNKS = 16
+# below this much work (pixels + intersection entries) the kernels run on one thread: launching
+# the thread team costs more than it saves, and far more when the cores are oversubscribed
+SERIAL_WORK = 1 << 15
+
+
+@contextlib.contextmanager
+def _threads_for(work):
+    if work >= SERIAL_WORK:
+        yield
+        return
+    prev = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(prev)
 
 
 def _float_dtype(*tensors):
@@ -306,47 +507,54 @@ class CompositeFunction(torch.autograd.Function):
         width = int(width)
         height = int(height)
         tdtype = _float_dtype(means2d, conics, colors, opacities, depths, background)
-        ndtype = np.float64 if tdtype == torch.float64 else np.float32
         device = means2d.device
         n = means2d.shape[0]
-        m = _np(means2d.reshape(n, 2), ndtype)
-        cn = _np(conics.reshape(n, 3), ndtype)
-        col = _np(colors.reshape(n, 3), ndtype)
-        op = _np(opacities.reshape(n), ndtype)
-        dp = _np(depths.reshape(n), ndtype)
-        rd = _np(radii.reshape(n), ndtype)
-        if background is None:
-            bg = np.zeros(3, ndtype)
-        else:
-            bg = _np(background.reshape(3), ndtype)
+        # kernels are compiled once, for float64 arrays (the per-pixel arithmetic is float64 anyway)
+        f64 = np.float64
+        dp = _np(depths.reshape(n), f64)
+        order = depth_order(dp)
+        # everything below works in depth-rank order (index k = k-th Gaussian front to back)
+        m = np.ascontiguousarray(_np(means2d.reshape(n, 2), f64)[order])
+        cn = np.ascontiguousarray(_np(conics.reshape(n, 3), f64)[order])
+        col = np.ascontiguousarray(_np(colors.reshape(n, 3), f64)[order])
+        op = np.ascontiguousarray(_np(opacities.reshape(n), f64)[order])
+        rd = np.ascontiguousarray(_np(radii.reshape(n), f64)[order])
+        dp = np.ascontiguousarray(dp[order])
+        bg = np.zeros(3, f64) if background is None else _np(background.reshape(3), f64)
 
-        offsets, ids, tiles_x, tiles_y = bin_gaussians(m, rd, dp, width, height)
-        rgb = np.empty((height, width, 3), ndtype)
-        dep = np.empty((height, width), ndtype)
-        tf = np.empty((height, width), ndtype)
+        rgb = np.empty((height, width, 3), f64)
+        dep = np.empty((height, width), f64)
+        tf = np.empty((height, width), f64)
         last = np.empty((height, width), np.int32)
-        if width > 0 and height > 0:
-            _forward_kernel(m, cn, col, op, dp, bg, offsets, ids, width, height,
-                            tiles_x, tiles_y, TILE_SIZE, rgb, dep, tf, last)
+        with _threads_for(4 * n + width * height):
+            bins = bin_gaussians(m, rd, width, height)
+            offsets, ids = bins["offsets"], bins["ids"]
+            tiles_x, tiles_y = bins["tiles_x"], bins["tiles_y"]
+            ext = _extent_kernel(cn, op) if n > 0 else np.zeros((0, 4), np.float64)
+            if width > 0 and height > 0:
+                _forward_kernel(m, cn, col, op, dp, bg, offsets, ids, ext, width, height,
+                                tiles_x, tiles_y, TILE_SIZE, rgb, dep, tf, last)
 
-        ctx.saved = (m, cn, col, op, dp, bg, offsets, ids, tf, last, width, height,
+        ctx.order = order
+        ctx.saved = (m, cn, col, op, dp, bg, bins, ext, tf, last, width, height,
                      tiles_x, tiles_y, n)
         ctx.has_bg = background is not None
         ctx.in_dtypes = tuple(x.dtype for x in (means2d, conics, colors, opacities, depths))
         ctx.in_shapes = tuple(x.shape for x in (means2d, conics, colors, opacities, depths))
         ctx.bg_dtype = background.dtype if background is not None else None
         ctx.device = device
-        rgb_t = torch.from_numpy(rgb).to(device)
-        dep_t = torch.from_numpy(dep).to(device)
-        alpha_t = torch.from_numpy(1.0 - tf).to(device)
+        ctx.out_dtype = tdtype
+        rgb_t = torch.from_numpy(rgb).to(device=device, dtype=tdtype)
+        dep_t = torch.from_numpy(dep).to(device=device, dtype=tdtype)
+        alpha_t = torch.from_numpy(1.0 - tf).to(device=device, dtype=tdtype)
         return rgb_t, dep_t, alpha_t
 
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_alpha):
-        (m, cn, col, op, dp, bg, offsets, ids, tf, last, width, height,
+        (m, cn, col, op, dp, bg, bins, ext, tf, last, width, height,
          tiles_x, tiles_y, n) = ctx.saved
-        ndtype = m.dtype
-        tdtype = torch.float64 if ndtype == np.float64 else torch.float32
+        ids = bins["ids"]
+        ndtype = np.float64
         needs = ctx.needs_input_grad
 
         def prep(g, shape):
@@ -360,10 +568,14 @@ class CompositeFunction(torch.autograd.Function):
 
         M = ids.shape[0]
         if M > 0 and width > 0 and height > 0 and any(needs[:5]):
-            entry = np.empty((M, 10), ndtype)
-            _backward_kernel(m, cn, col, op, dp, bg, offsets, ids, width, height,
-                             tiles_x, tiles_y, TILE_SIZE, tf, last, grb, gdp, gal, entry)
-            per = _scatter_kernel(entry, ids, n)
+            entry = np.zeros((M, 10), ndtype)
+            with _threads_for(M + width * height):
+                _backward_kernel(m, cn, col, op, dp, bg, bins["offsets"], ids, bins["slot"], ext,
+                                 width, height, tiles_x, tiles_y, TILE_SIZE, tf, last,
+                                 grb, gdp, gal, entry)
+                per_rank = _scatter_kernel(entry, bins["goff"], n)
+            per = np.empty_like(per_rank)
+            per[ctx.order] = per_rank
         else:
             per = np.zeros((n, 10), np.float64)
         per_t = torch.from_numpy(per)
@@ -381,8 +593,7 @@ class CompositeFunction(torch.autograd.Function):
         gdz = out(slice(9, 10), 4)
         gbg = None
         if ctx.has_bg and needs[8]:
-            gbg = (torch.from_numpy(tf.astype(np.float64))[..., None]
-                   * torch.from_numpy(grb.astype(np.float64))).sum(dim=(0, 1))
+            gbg = (torch.from_numpy(tf)[..., None] * torch.from_numpy(grb)).sum(dim=(0, 1))
             gbg = gbg.to(dtype=ctx.bg_dtype, device=ctx.device)
         return gm, gcn, gcol, gop, gdz, None, None, None, gbg
 
@@ -410,24 +621,22 @@ def composite(means2d, conics, colors, opacities, depths, radii, width, height, 
                                    int(width), int(height), background)
 
 
-_WARM = set()
+_WARM = []
 
 
-def warmup(dtypes=(torch.float32,)):
-    """Compile (or load from the on-disk cache) the kernels for the given dtypes, cheaply."""
-    for dt in dtypes:
-        if dt in _WARM:
-            continue
-        g = torch.Generator().manual_seed(0)
-        n = 4
-        means = (torch.rand(n, 2, generator=g, dtype=dt) * 20).requires_grad_(True)
-        conics = torch.tensor([[0.3, 0.0, 0.3]], dtype=dt).repeat(n, 1).requires_grad_(True)
-        colors = torch.rand(n, 3, generator=g, dtype=dt).requires_grad_(True)
-        op = torch.full((n,), 0.5, dtype=dt).requires_grad_(True)
-        z = torch.rand(n, generator=g, dtype=dt) + 1
-        z.requires_grad_(True)
-        r = torch.full((n,), 5.0, dtype=dt)
-        bg = torch.zeros(3, dtype=dt, requires_grad=True)
-        rgb, d, a = composite(means, conics, colors, op, z, r, 20, 18, bg)
-        (rgb.sum() + d.sum() + a.sum()).backward()
-        _WARM.add(dt)
+def warmup():
+    """Compile the kernels (or load them from numba's on-disk cache) with a tiny call."""
+    if _WARM:
+        return
+    g = torch.Generator().manual_seed(0)
+    n = 4
+    means = (torch.rand(n, 2, generator=g) * 20).requires_grad_(True)
+    conics = torch.tensor([[0.3, 0.0, 0.3]]).repeat(n, 1).requires_grad_(True)
+    colors = torch.rand(n, 3, generator=g).requires_grad_(True)
+    op = torch.full((n,), 0.5).requires_grad_(True)
+    z = (torch.rand(n, generator=g) + 1).requires_grad_(True)
+    r = torch.full((n,), 5.0)
+    bg = torch.zeros(3, requires_grad=True)
+    rgb, d, a = composite(means, conics, colors, op, z, r, 20, 18, bg)
+    (rgb.sum() + d.sum() + a.sum()).backward()
+    _WARM.append(True)

@@ -40,29 +40,27 @@ def frustum_cull(means: torch.Tensor, camera: Camera, near: float, margin: float
         return torch.nonzero(keep).squeeze(1)
 
 
-def project(means, quats, log_scales, opacity_logits, sh, camera: Camera, *, near: float = 0.01,
-            cull: bool = True) -> Projected:
-    """Project Gaussians into `camera`. Gaussians behind the near plane or off-screen are dropped."""
-    dtype = means.dtype
-    index = frustum_cull(means, camera, near) if cull else torch.arange(means.shape[0])
-    means, quats, log_scales = means[index], quats[index], log_scales[index]
-    opacity_logits, sh = opacity_logits[index], sh[index]
+def covariances(quats, log_scales) -> torch.Tensor:
+    """World-space 3x3 covariances R S S R^T of Gaussians."""
+    M = quat_to_matrix(quats) * torch.exp(log_scales)[:, None, :]
+    return M @ M.transpose(1, 2)
 
-    R = camera.R.to(dtype)
-    pc = means @ R.T + camera.t.to(dtype)
+
+def project_covariances(means, cov_world, sh, R, t, intrinsics, *, near: float = 0.01):
+    """The core of the projection, with the world-to-camera pose (R, t) as tensors.
+
+    Differentiable (also in forward mode) in every tensor argument, so a pose can carry tangents.
+    intrinsics = (fx, fy, cx, cy, width, height). Returns means2d, conics, colors, depths, radii."""
+    fx, fy, cx, cy, width, height = intrinsics
+    pc = means @ R.T + t
     x, y, z = pc.unbind(1)
     z = z.clamp_min(near)
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-
-    rot = quat_to_matrix(quats)
-    M = rot * torch.exp(log_scales)[:, None, :]
-    cov_world = M @ M.transpose(1, 2)
     cov_cam = R @ cov_world @ R.T
 
     # clamp the Jacobian's view angle (as gsplat does) for Gaussians far outside the image
-    tan_x, tan_y = 0.5 * camera.width / fx, 0.5 * camera.height / fy
-    tx = z * torch.clamp(x / z, -(cx / fx + 0.3 * tan_x), (camera.width - cx) / fx + 0.3 * tan_x)
-    ty = z * torch.clamp(y / z, -(cy / fy + 0.3 * tan_y), (camera.height - cy) / fy + 0.3 * tan_y)
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    tx = z * torch.clamp(x / z, -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
+    ty = z * torch.clamp(y / z, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
     zero = torch.zeros_like(z)
     J = torch.stack([fx / z, zero, -fx * tx / (z * z), zero, fy / z, -fy * ty / (z * z)], dim=1).reshape(-1, 2, 3)
     cov2d = J @ cov_cam @ J.transpose(1, 2)
@@ -79,11 +77,29 @@ def project(means, quats, log_scales, opacity_logits, sh, camera: Camera, *, nea
     radii = torch.where(ok, radii, torch.zeros_like(radii))
 
     means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=1)
-    on_screen = (means2d[:, 0] + radii > 0) & (means2d[:, 0] - radii < camera.width) & \
-                (means2d[:, 1] + radii > 0) & (means2d[:, 1] - radii < camera.height)
+    on_screen = (means2d[:, 0] + radii > 0) & (means2d[:, 0] - radii < width) & \
+                (means2d[:, 1] + radii > 0) & (means2d[:, 1] - radii < height)
     radii = torch.where(on_screen, radii, torch.zeros_like(radii))
 
-    dirs = means - camera.center.to(dtype)
+    center = -(R.T @ t)
+    dirs = means - center
     dirs = dirs / dirs.norm(dim=1, keepdim=True).clamp_min(1e-12)
     colors = torch.clamp_min(eval_sh(sh, dirs) + 0.5, 0.0)
+    return means2d, conics, colors, z, radii
+
+
+def intrinsics_of(camera: Camera) -> tuple:
+    return (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+
+
+def project(means, quats, log_scales, opacity_logits, sh, camera: Camera, *, near: float = 0.01,
+            cull: bool = True) -> Projected:
+    """Project Gaussians into `camera`. Gaussians behind the near plane or off-screen are dropped."""
+    dtype = means.dtype
+    index = frustum_cull(means, camera, near) if cull else torch.arange(means.shape[0])
+    means, quats, log_scales = means[index], quats[index], log_scales[index]
+    opacity_logits, sh = opacity_logits[index], sh[index]
+    means2d, conics, colors, z, radii = project_covariances(
+        means, covariances(quats, log_scales), sh, camera.R.to(dtype), camera.t.to(dtype),
+        intrinsics_of(camera), near=near)
     return Projected(means2d, conics, colors, torch.sigmoid(opacity_logits), z, radii, index)

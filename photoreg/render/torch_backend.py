@@ -53,13 +53,30 @@ def _background(background, dtype):
     return torch.zeros(3, dtype=dtype) if background is None else torch.as_tensor(background, dtype=dtype)
 
 
+def _tile_rects(means2d, radii, width, height, tile=TILE):
+    """Inclusive tile rectangle (tx0, tx1, ty0, ty1) each Gaussian's square footprint touches."""
+    tw, th = (width + tile - 1) // tile, (height + tile - 1) // tile
+    m, r = means2d.detach(), radii.detach()
+    tx0 = torch.clamp(torch.floor((m[:, 0] - r) / tile), 0, tw - 1).long()
+    tx1 = torch.clamp(torch.floor((m[:, 0] + r) / tile), 0, tw - 1).long()
+    ty0 = torch.clamp(torch.floor((m[:, 1] - r) / tile), 0, th - 1).long()
+    ty1 = torch.clamp(torch.floor((m[:, 1] + r) / tile), 0, th - 1).long()
+    return tx0, tx1, ty0, ty1
+
+
 def composite_dense(means2d, conics, colors, opacities, depths, radii, width, height, background=None):
-    """Reference compositor: every live Gaussian at every pixel. Small images only."""
+    """Reference compositor: every live Gaussian at every pixel of the tiles its footprint touches
+    (the same tile rule as the binned compositors, so all backends give the same image). Small
+    images only."""
     dtype = means2d.dtype
     live = torch.nonzero(radii > 0).squeeze(1)
     order = live[torch.argsort(depths[live].detach(), stable=True)]
     pix = _pixel_centres(0, 0, width, height, dtype)
     alpha = _alphas(pix, means2d[order], conics[order], opacities[order])
+    tx0, tx1, ty0, ty1 = _tile_rects(means2d[order], radii[order], width, height)
+    ptx, pty = (pix[:, 0].floor().long() // TILE)[:, None], (pix[:, 1].floor().long() // TILE)[:, None]
+    in_tile = (ptx >= tx0[None]) & (ptx <= tx1[None]) & (pty >= ty0[None]) & (pty <= ty1[None])
+    alpha = torch.where(in_tile, alpha, torch.zeros_like(alpha))
     ones = torch.ones(pix.shape[0], dtype=dtype)
     w, _, T = _blend(alpha, ones, ones)
     bg = _background(background, dtype)
@@ -78,11 +95,7 @@ def bin_gaussians(means2d, radii, width, height, tile=TILE, depths=None):
         live = torch.nonzero(radii > 0).squeeze(1)
         if depths is not None:
             live = live[torch.argsort(depths[live].detach(), stable=True)]
-        m, r = means2d.detach()[live], radii[live]
-        tx0 = torch.clamp(torch.floor((m[:, 0] - r) / tile), 0, tw - 1).long()
-        tx1 = torch.clamp(torch.floor((m[:, 0] + r) / tile), 0, tw - 1).long()
-        ty0 = torch.clamp(torch.floor((m[:, 1] - r) / tile), 0, th - 1).long()
-        ty1 = torch.clamp(torch.floor((m[:, 1] + r) / tile), 0, th - 1).long()
+        tx0, tx1, ty0, ty1 = _tile_rects(means2d[live], radii[live], width, height, tile)
         nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
         counts = nx * ny
         owner = torch.repeat_interleave(torch.arange(live.shape[0]), counts)

@@ -206,6 +206,14 @@ def extract_features(view: View, backend: str = "sift", *, cache: bool = True, *
 
 # --- matching ------------------------------------------------------------------------------------
 
+def _gram(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b.T. Small products go through OpenCV's single-threaded gemm: a multithreaded BLAS on
+    busy shared cores can spend ~10 ms of thread hand-off on a 128 x 128 product."""
+    if a.shape[0] * b.shape[0] <= 250_000:
+        return cv2.gemm(np.ascontiguousarray(a), np.ascontiguousarray(b), 1.0, None, 0.0, flags=cv2.GEMM_2_T)
+    return a @ b.T
+
+
 def match_features(fa: Features, fb: Features, ratio: float = 0.8, *, mutual: bool = True) -> Matches:
     """Putative matches: nearest neighbours in descriptor space that pass Lowe's ratio test
     (best / second-best distance < ratio, in both directions when `mutual`) and, if `mutual`,
@@ -215,7 +223,7 @@ def match_features(fa: Features, fb: Features, ratio: float = 0.8, *, mutual: bo
         return Matches()
     da, db = fa.descriptors.astype(np.float32), fb.descriptors.astype(np.float32)
     # squared Euclidean distance for unit vectors: 2 - 2 cos
-    d2 = np.maximum(2.0 - 2.0 * (da @ db.T), 0.0)
+    d2 = np.maximum(2.0 - 2.0 * _gram(da, db), 0.0)
     d = np.sqrt(d2)
     ab2 = np.argpartition(d, 1, axis=1)[:, :2]  # two smallest per row (unordered)
     rows = np.arange(na)

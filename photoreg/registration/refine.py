@@ -1,0 +1,230 @@
+"""Photometric refinement: Levenberg-Marquardt on the masked L1 difference of renders of A and T(B).
+
+The update is parameterised about a pivot p in A's frame (the overlap's centroid), because scaling
+about a camera centre leaves that camera's image unchanged and would give scale no gradient:
+    T(theta) = [x -> exp(ds) R(dw) (x - p) + p + extent * dt] o T0,   theta = (ds, dw, dt).
+The exact Jacobian of every masked pixel comes from one forward-mode pass through the compositor
+(render/jvp.py), and L1 is minimised by iteratively reweighted least squares.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..geometry.sim3 import Sim3
+from ..geometry.transform import transform_model
+from ..model import GaussianModel
+from ..render import render
+from ..geometry.rotation import rotvec_to_matrix
+from ..render.jvp import composite_jvp
+from ..render.projection import covariances, frustum_cull, intrinsics_of, project_covariances
+
+
+@dataclass
+class RefineResult:
+    transform: Sim3
+    loss_initial: float  # mean |A - T(B)| over the overlap mask, at the start
+    loss_final: float
+    overlap_fraction: float  # pixels both render / pixels either renders, at the finest level
+    history: list = field(default_factory=list)  # (level width, iteration, loss)
+    iterations: int = 0
+
+
+def delta_sim3(theta: torch.Tensor, pivot: torch.Tensor, extent: float) -> Sim3:
+    """x -> exp(ds) R(dw) (x - p) + p + extent * dt  (differentiable, forward mode too)."""
+    theta = torch.as_tensor(theta, dtype=torch.float64)
+    s = torch.exp(theta[0])
+    R = rotvec_to_matrix(theta[1:4])
+    return Sim3(s, R, pivot - s * (R @ pivot) + extent * theta[4:7])
+
+
+def _pose_seeing(D: Sim3, camera: Camera):
+    """World-to-camera (R, t) of the camera that sees the model as `camera` sees D(model).
+
+    Moving the camera instead of the Gaussians keeps the model fixed within a level, so only a
+    7-parameter pose carries tangents. Depths it renders are those of D(model) divided by s."""
+    R = camera.R @ D.R
+    t = (camera.t + camera.R @ D.t) / D.scale
+    return R, t
+
+
+def _relevant(model: GaussianModel, cameras: list[Camera], near: float) -> GaussianModel:
+    """Only the Gaussians some refinement camera can see (the rest cannot change a residual)."""
+    keep = torch.zeros(len(model), dtype=torch.bool)
+    for cam in cameras:
+        keep[frustum_cull(model.means, cam, near, margin=0.3)] = True
+    return model.subset(keep)
+
+
+class _Level:
+    """One resolution level: A's target images, B (already moved by the current estimate), masks."""
+
+    def __init__(self, model_a, model_b, cameras, pivot, extent, backend, near, depth_weight):
+        self.cams, self.pivot, self.extent, self.backend, self.near = cameras, pivot, extent, backend, near
+        self.depth_weight = depth_weight
+        a_sub = _relevant(model_a, cameras, near)
+        self.b = _relevant(model_b.detach(), cameras, near).to(dtype=torch.float64)
+        self.cov = covariances(self.b.quats, self.b.log_scales)
+        self.opac = torch.sigmoid(self.b.opacity_logits)
+        with torch.no_grad():
+            self.targets = [render(a_sub, c, backend=backend, near=near) for c in cameras]
+        out = self.render_all(np.zeros(7))
+        alpha = [o[2] for o in out]
+        self.masks = [((t.alpha > 0.5) & (torch.as_tensor(ab) > 0.5)).numpy() for t, ab in zip(self.targets, alpha)]
+        # depth is compared only where both surfaces are solid, so expected depth is well defined
+        self.dmasks = [m & (t.alpha.numpy() > 0.95) & (ab > 0.95) for m, t, ab in zip(self.masks, self.targets, alpha)]
+        self.n_mask = int(sum(m.sum() for m in self.masks))
+        union = sum(int(((t.alpha > 0.5) | (torch.as_tensor(ab) > 0.5)).sum()) for t, ab in zip(self.targets, alpha))
+        self.overlap = self.n_mask / max(union, 1)
+        self.out0 = out
+
+    def camera_at(self, theta, cam):
+        R, t = _pose_seeing(delta_sim3(theta, self.pivot, self.extent), cam)
+        return replace(cam, R=R.detach(), t=t.detach())
+
+    def render_all(self, theta):
+        """(rgb, depth in A's units, alpha) of B at every camera, moved by delta(theta)."""
+        out = []
+        s = math.exp(float(theta[0]))
+        with torch.no_grad():
+            for cam in self.cams:
+                r = render(self.b, self.camera_at(theta, cam), backend=self.backend, near=self.near)
+                out.append((r.rgb.numpy(), r.depth.numpy() * s, r.alpha.numpy()))
+        return out
+
+    def _residual_view(self, rgb, depth, tgt, mask, dmask):
+        r = [(rgb - tgt.rgb.numpy())[mask].reshape(-1)]
+        if self.depth_weight > 0:
+            da = tgt.depth.numpy()[dmask]
+            r.append(self.depth_weight * (depth[dmask] / da - 1.0))
+        return np.concatenate(r)
+
+    def residual(self, out) -> np.ndarray:
+        return np.concatenate([self._residual_view(rgb, dep, t, m, dm) for (rgb, dep, _), t, m, dm
+                               in zip(out, self.targets, self.masks, self.dmasks)])
+
+    def loss(self, out) -> float:
+        """Mean absolute colour residual over the overlap (the reported photometric loss)."""
+        return float(np.concatenate([np.abs(rgb - t.rgb.numpy())[m].reshape(-1)
+                                     for (rgb, _, _), t, m in zip(out, self.targets, self.masks)]).mean())
+
+    def objective(self, out) -> float:
+        return float(np.abs(self.residual(out)).sum())
+
+    def linearize(self, theta):
+        """Residuals over the masks and their exact Jacobian (forward-mode through the compositor)."""
+        th = torch.as_tensor(theta, dtype=torch.float64)
+        res, jac = [], []
+        for cam, tgt, mask, dmask in zip(self.cams, self.targets, self.masks, self.dmasks):
+            idx = frustum_cull(self.b.means, self.camera_at(theta, cam), self.near)
+            means, cov, sh = self.b.means[idx], self.cov[idx], self.b.sh[idx]
+
+            def project_at(x):
+                R, t = _pose_seeing(delta_sim3(x, self.pivot, self.extent), cam)
+                m2, con, col, z, _ = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
+                return m2, con, col, z * torch.exp(x[0])  # depth in A's units
+
+            with torch.no_grad():
+                R, t = _pose_seeing(delta_sim3(th, self.pivot, self.extent), cam)
+                m2, con, col, z, radii = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
+                z = z * torch.exp(th[0])
+            tangents = torch.func.jacfwd(project_at)(th)
+            lead = lambda x: np.moveaxis(x.detach().numpy(), -1, 0)  # noqa: E731  (..., 7) -> (7, ...)
+            (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(
+                m2.numpy(), con.numpy(), col.numpy(), self.opac[idx].numpy(), z.numpy(), radii.numpy(),
+                cam.width, cam.height, *(lead(x) for x in tangents))
+            safe = np.maximum(alpha, 1e-6)
+            depth = dacc / safe
+            res.append(self._residual_view(rgb, depth, tgt, mask, dmask))
+            jac_view = [np.moveaxis(d_rgb, 0, -1)[mask].reshape(-1, 7)]
+            if self.depth_weight > 0:
+                d_depth = (d_dacc - depth[None] * d_alpha) / safe[None]  # (7, H, W)
+                jac_view.append(self.depth_weight * np.moveaxis(d_depth, 0, -1)[dmask] / tgt.depth.numpy()[dmask][:, None])
+            jac.append(np.concatenate(jac_view))
+        return np.concatenate(res), np.concatenate(jac)
+
+
+def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
+           pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
+           backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, progress=None) -> RefineResult:
+    """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
+
+    Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
+    best parameters seen are kept, and a level ends when a step no longer lowers the objective.
+    The residual is the colour difference plus, with weight `depth_weight`, the relative
+    difference of rendered depths: images alone barely constrain scale when the cameras are close
+    together (scaling about a camera centre leaves its image unchanged); depth does."""
+    pivot = torch.as_tensor(pivot, dtype=torch.float64)
+    history: list = []
+    loss_initial, overlap, iters = None, 0.0, 0
+    T_cur = T0.detach()
+    for width in widths:
+        level = _Level(model_a, transform_model(model_b.detach(), T_cur), [c.resized(width) for c in cameras],
+                       pivot, extent, backend, near, depth_weight)
+        overlap = level.overlap
+        if level.n_mask < 50:
+            break
+        theta = np.zeros(7)
+        objective, loss = level.objective(level.out0), level.loss(level.out0)
+        loss_initial = loss if loss_initial is None else loss_initial
+        history.append((width, 0, loss))
+        lam = 1e-4
+        for it in range(1, max_iters + 1):
+            iters += 1
+            r, J = level.linearize(theta)
+            w = 1.0 / np.maximum(np.abs(r), 0.01)  # IRLS: weighted least squares -> L1
+            H = (J.T * w) @ J
+            g = (J.T * w) @ r
+            accepted = False
+            for _ in range(5):
+                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                cand = theta + step
+                out = level.render_all(cand)
+                objective_c = level.objective(out)
+                if objective_c < objective:
+                    theta, objective, loss, accepted = cand, objective_c, level.loss(out), True
+                    lam = max(lam / 4, 1e-7)
+                    break
+                lam *= 8
+            history.append((width, it, loss))
+            if progress is not None:
+                progress(width, it, loss)
+            if not accepted or np.abs(step).max() < 1e-6:
+                break
+        T_cur = (delta_sim3(theta, pivot, extent) @ T_cur).detach()
+    final = history[-1][2] if history else math.nan
+    return RefineResult(T_cur, loss_initial if loss_initial is not None else math.nan, final, overlap, history, iters)
+
+
+def photometric_residual(model_a, model_b, T: Sim3, cameras, *, width: int, backend="auto", near=0.01):
+    """(overlap fraction, mean |A - T(B)| over pixels both render) at `cameras` (A's frame)."""
+    num, n_mask, union = 0.0, 0, 0
+    with torch.no_grad():
+        bt = transform_model(model_b, T)
+        for cam in cameras:
+            cam = cam.resized(width)
+            ra = render(model_a, cam, backend=backend, near=near)
+            rb = render(bt, cam, backend=backend, near=near)
+            m = (ra.alpha > 0.5) & (rb.alpha > 0.5)
+            num += float((ra.rgb - rb.rgb).abs()[m].sum())
+            n_mask += int(m.sum())
+            union += int(((ra.alpha > 0.5) | (rb.alpha > 0.5)).sum())
+    return n_mask / max(union, 1), (num / (3 * n_mask) if n_mask else math.nan)
+
+
+def image_contrast(model_a, cameras, *, width: int, backend="auto", near=0.01) -> float:
+    """Mean absolute deviation of A's rendered colours from their mean: the residual of knowing nothing."""
+    vals = []
+    with torch.no_grad():
+        for cam in cameras:
+            r = render(model_a, cam.resized(width), backend=backend, near=near)
+            vals.append(r.rgb[r.alpha > 0.5])
+    if not vals or sum(len(v) for v in vals) == 0:
+        return math.nan
+    v = torch.cat(vals)
+    return float((v - v.mean(0)).abs().mean())
