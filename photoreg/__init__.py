@@ -8,12 +8,19 @@
 
 __version__ = "0.1.0"
 
+import os as _os
+
+# torch and the numba kernels share one OpenMP runtime; idle OpenMP threads spin by default, and
+# on a small machine the spinning threads of one starve the other (torch ops measured up to 10x
+# slower right after a numba kernel). Passive waiting removes that. Must precede torch's import.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from .camera import Camera
 from .errors import InputError, PhotoregError, RegistrationFailed
 from .geometry.sim3 import Sim3, umeyama
 from .geometry.transform import transform_model
 from .model import GaussianModel
-from .render import RenderOutput, render
+from .rendering import RenderOutput, render
 
 try:  # the I/O and registration modules are optional at import time while they are built
     from .io import load_model, read_cameras, save_model, write_cameras_json

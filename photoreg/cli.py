@@ -109,7 +109,7 @@ def cmd_render(args) -> int:
     from PIL import Image
 
     from .io import load_model, read_cameras
-    from .render import render
+    from .rendering import render
 
     cams = read_cameras(args.cameras)
     if not 0 <= args.index < len(cams):

@@ -13,7 +13,7 @@ from photoreg.registration.coarse import (COARSE_BACKENDS, depth_ratio_scale, es
 from photoreg.registration.matching import Matches, extract_features
 from photoreg.registration.retrieval import PairScore, rank_pairs
 from photoreg.registration.views import View
-from photoreg.render import render
+from photoreg.rendering import render
 
 C0 = 0.28209479177387814
 W, H = 96, 72

@@ -1,8 +1,8 @@
-"""Tests for the numba CPU compositor (photoreg.render.numba_backend).
+"""Tests for the numba CPU compositor (photoreg.rendering.numba_backend).
 
 The reference here is a tiny dense (every pixel x every Gaussian) pure-torch compositor that uses
 autograd; it implements the same rules, including the tile footprint test, independently of the
-numba code and of photoreg.render.torch_backend.
+numba code and of photoreg.rendering.torch_backend.
 """
 import math
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-nb = pytest.importorskip("photoreg.render.numba_backend")
+nb = pytest.importorskip("photoreg.rendering.numba_backend")
 
 TILE = 16
 
@@ -239,6 +239,21 @@ def test_all_culled_or_offscreen():
     assert (means.grad == 0).all()
 
 
+def test_non_finite_gaussians_are_skipped():
+    scene = random_scene(8, n=40, dtype=torch.float32)
+    means, conics, colors, opac, depths, radii, bg = [t.clone() for t in scene]
+    conics[0] = float("nan")
+    means[1] = float("nan")
+    radii[2] = float("inf")
+    opac[3] = float("nan")
+    out = nb.composite(means, conics, colors, opac, depths, radii, 40, 24, bg)
+    keep = torch.arange(40) >= 4
+    ref = nb.composite(*(t[keep] for t in (means, conics, colors, opac, depths, radii)), 40, 24, bg)
+    for a, b in zip(out, ref):
+        assert torch.isfinite(a).all()
+        assert torch.equal(a, b)
+
+
 def test_tile_footprint_rule():
     """A Gaussian only takes part in the tiles its square footprint overlaps."""
     dt = torch.float64
@@ -279,8 +294,47 @@ def test_deterministic_and_input_handling():
     torch.testing.assert_close(outs[0][0].double(), ref[0], rtol=0, atol=1e-5)
 
 
+def test_parallel_matches_serial_bitwise(monkeypatch):
+    """Large enough for the multi-threaded path; must equal the single-threaded run exactly
+    (tiles are independent and the per-Gaussian gradient sums run in a fixed order)."""
+    W, H = 160, 128
+    scene = random_scene(6, n=4000, width=W, height=H, dtype=torch.float32, scale=(1.0, 4.0))
+    weights = _weights(6, W, H)
+    out_p, g_p = _run(nb.composite, scene, W, H, torch.float32, weights)
+    monkeypatch.setattr(nb, "SERIAL_WORK", 1 << 62)
+    out_s, g_s = _run(nb.composite, scene, W, H, torch.float32, weights)
+    for a, b in zip(out_p + g_p, out_s + g_s):
+        assert torch.equal(a, b)
+    assert out_p[2].min() < 0.5 < out_p[2].max()
+
+
+def test_depth_order_is_stable_argsort():
+    rng = np.random.default_rng(0)
+    d = rng.integers(0, 50, 10000).astype(np.float32) * 0.25  # many ties
+    d[rng.integers(0, 10000, 20)] = np.nan
+    d[:3] = [-0.0, 0.0, -1.5]
+    ref = np.argsort(np.where(d == 0, 0.0, d), kind="stable")
+    for arr in (d, d.astype(np.float64)):
+        assert np.array_equal(nb.depth_order(arr), ref)
+    d64 = rng.random(5000) + 1.0  # not float32-representable
+    d64[100:200] = d64[0]
+    assert np.array_equal(nb.depth_order(d64), np.argsort(d64, kind="stable"))
+
+
+def test_zero_size_image_and_partial_requires_grad():
+    scene = random_scene(7, n=30, dtype=torch.float32)
+    means, conics, colors, opac, depths, radii, bg = scene
+    rgb, dep, alp = nb.composite(means, conics, colors, opac, depths, radii, 0, 7)
+    assert rgb.shape == (7, 0, 3) and dep.shape == (7, 0) and alp.shape == (7, 0)
+    m = means.clone().requires_grad_(True)
+    rgb, dep, alp = nb.composite(m, conics, colors, opac, depths, radii, 40, 24)
+    assert rgb.dtype == torch.float32 and not colors.requires_grad
+    rgb.sum().backward()
+    assert m.grad is not None and m.grad.abs().sum() > 0
+
+
 def test_agrees_with_torch_backend_if_present():
-    tb = pytest.importorskip("photoreg.render.torch_backend")
+    tb = pytest.importorskip("photoreg.rendering.torch_backend")
     W, H = 40, 24
     scene = random_scene(5, width=W, height=H, dtype=torch.float64)
     means, radii = scene[0], scene[5].clone()

@@ -16,20 +16,20 @@ from photoreg.camera import Camera
 from photoreg.geometry.sim3 import Sim3
 from photoreg.geometry.transform import transform_model
 from photoreg.model import GaussianModel
-from photoreg.render import render
-from photoreg.render.projection import project
-from photoreg.render.torch_backend import composite_dense, composite_tiled
+from photoreg.rendering import render
+from photoreg.rendering.projection import project
+from photoreg.rendering.torch_backend import composite_dense, composite_tiled
 
 F64 = torch.float64
 C0 = 0.5 / math.sqrt(math.pi)  # degree-0 real SH constant
 ALPHA_MIN = 1.0 / 255.0
 
 try:
-    from photoreg.render import numba_backend  # noqa: F401
+    from photoreg.rendering import numba_backend  # noqa: F401
 
     HAVE_NUMBA, NUMBA_WHY = True, ""
 except Exception as e:  # ImportError, or a broken module while it is being worked on
-    HAVE_NUMBA, NUMBA_WHY = False, f"photoreg.render.numba_backend does not import: {e!r}"
+    HAVE_NUMBA, NUMBA_WHY = False, f"photoreg.rendering.numba_backend does not import: {e!r}"
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason=NUMBA_WHY or "numba backend unavailable")
 
@@ -343,7 +343,7 @@ def test_tile_footprint_rule_same_in_all_compositors():
 
 @needs_numba
 def test_numba_matches_dense(scene_refs):
-    from photoreg.render.numba_backend import composite
+    from photoreg.rendering.numba_backend import composite
 
     name, cam, m, (rgb, dep, alpha), grads, _ = scene_refs
     (rgb2, dep2, alpha2), grads2, _ = _composite_and_grads(m, cam, composite)

@@ -14,7 +14,7 @@ from photoreg.registration.matching import (FEATURE_BACKENDS, extract_features, 
                                         verify_matches)
 from photoreg.registration.retrieval import RETRIEVAL_BACKENDS, rank_pairs, shortlist_scores
 from photoreg.registration.views import View
-from photoreg.render import render
+from photoreg.rendering import render
 
 C0 = 0.28209479177387814
 W, H = 96, 72

@@ -10,7 +10,7 @@ import torch
 
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
-from ..render import render
+from ..rendering import render
 from .scene import make_partial_model, make_room, make_trajectories, random_sim3
 
 

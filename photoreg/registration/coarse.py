@@ -35,6 +35,7 @@ from ..errors import InputError
 from ..geometry.sim3 import Sim3, ransac_sim3
 from .matching import Matches, extract_features, match_features, verify_matches
 from .retrieval import PairScore
+from .scale import _depth_ratio_sum, depth_ratio_scale  # noqa: F401  (the paper's estimator)
 from .views import View
 
 __all__ = ["CoarseResult", "COARSE_BACKENDS", "estimate_coarse", "depth_ratio_scale", "sample_depth",
@@ -254,43 +255,6 @@ def _coarse_keypoints(views_a: Sequence[View], views_b: Sequence[View], pairs, *
     rmse = float(np.sqrt((res[mask] ** 2).sum(1).mean()))
     return CoarseResult(T, n, n_in, n_in / n, rmse, used, src, dst, mask, w, pid, threshold, "keypoints",
                         f"{n_in}/{n} inliers from {len(used)} pairs", details)
-
-
-# --- the paper's scale estimator -----------------------------------------------------------------
-
-def _depth_ratio_sum(D, Dbar, C, valid, normalize: bool) -> float:
-    """sum(C * D / Dbar) over valid pixels (divided by sum(C) when normalize)."""
-    D, Dbar, C = (np.asarray(x, np.float64) for x in (D, Dbar, C))
-    if not (D.shape == Dbar.shape == C.shape):
-        raise ValueError(f"depth, reference depth and confidence shapes differ: {D.shape}, {Dbar.shape}, {C.shape}")
-    ok = np.isfinite(D) & np.isfinite(Dbar) & np.isfinite(C) & (D > 0) & (Dbar > 0) & (C > 0)
-    if valid is not None:
-        ok &= np.asarray(valid, bool)
-    if not ok.any():
-        raise ValueError("no valid pixels for the depth-ratio scale")
-    num = float((C[ok] * D[ok] / Dbar[ok]).sum())
-    return num / float(C[ok].sum()) if normalize else num
-
-
-def depth_ratio_scale(depth_a, depth_ref_a, conf_a, depth_b, depth_ref_b, conf_b, *, valid_a=None,
-                      valid_b=None, normalize: bool = True) -> float:
-    """Scale s of the B -> A transform from depth maps (PhotoReg, Scale Estimation):
-
-        s = sum(C1 * D1 / D1bar) / sum(C2 * D2 / D2bar)
-
-    D1 = depth_a: model A's rendered depth of image 1; D1bar = depth_ref_a: the foundation
-    model's depth of the same image; C1 = conf_a its confidence; likewise D2, D2bar, C2 for model
-    B's image. D1bar and D2bar must share one scale (both from the same two-view inference).
-
-    Only valid pixels count: finite, D > 0, Dbar > 0, C > 0, and the optional valid_* masks.
-    With normalize=True (default) each sum is divided by its total confidence, i.e. the ratio of
-    the two confidence-weighted mean depth ratios: this equals the paper's expression when the
-    two confidence totals are equal and is unbiased when they are not (different valid areas or
-    confidence levels). normalize=False gives the paper's expression literally.
-    """
-    ra = _depth_ratio_sum(depth_a, depth_ref_a, conf_a, valid_a, normalize)
-    rb = _depth_ratio_sum(depth_b, depth_ref_b, conf_b, valid_b, normalize)
-    return ra / rb
 
 
 # --- dust3r backend ------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ class RegistrationConfig:
     refine_widths: tuple = (64, 128, 256)
     refine_iters: int = 10
     refine_views: int = 6
+    depth_weight: float = 1.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
     min_confidence: float = 0.5
     backend: str = "auto"
     seed: int = 0
@@ -200,7 +201,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     if config.refine:
         _log(config, f"photometric refinement at {len(ref_cams)} viewpoints, widths {list(config.refine_widths)}")
         ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
-                     max_iters=config.refine_iters, backend=config.backend, near=near_a)
+                     max_iters=config.refine_iters, backend=config.backend, near=near_a,
+                     depth_weight=config.depth_weight)
         T_final = ref.transform
         stages["refine"] = {"transform": _sim3_summary(T_final), "loss_initial": ref.loss_initial,
                             "loss_final": ref.loss_final, "iterations": ref.iterations,

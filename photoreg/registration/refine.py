@@ -19,10 +19,10 @@ from ..camera import Camera
 from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
 from ..model import GaussianModel
-from ..render import render
+from ..rendering import render
 from ..geometry.rotation import rotvec_to_matrix
-from ..render.jvp import composite_jvp
-from ..render.projection import covariances, frustum_cull, intrinsics_of, project_covariances
+from ..rendering.jvp import composite_jvp
+from ..rendering.projection import covariances, frustum_cull, intrinsics_of, project_covariances
 
 
 @dataclass
@@ -59,6 +59,9 @@ def _relevant(model: GaussianModel, cameras: list[Camera], near: float) -> Gauss
     for cam in cameras:
         keep[frustum_cull(model.means, cam, near, margin=0.3)] = True
     return model.subset(keep)
+
+
+_FD_STEP = 1e-6
 
 
 class _Level:
@@ -126,14 +129,21 @@ class _Level:
 
             def project_at(x):
                 R, t = _pose_seeing(delta_sim3(x, self.pivot, self.extent), cam)
-                m2, con, col, z, _ = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
-                return m2, con, col, z * torch.exp(x[0])  # depth in A's units
+                m2, con, col, z, radii = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
+                return m2, con, col, z * torch.exp(x[0]), radii  # depth in A's units
 
             with torch.no_grad():
-                R, t = _pose_seeing(delta_sim3(th, self.pivot, self.extent), cam)
-                m2, con, col, z, radii = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
-                z = z * torch.exp(th[0])
-            tangents = torch.func.jacfwd(project_at)(th)
+                m2, con, col, z, radii = project_at(th)
+                # tangents of the projected Gaussians by central differences: the projection is smooth
+                # (footprints and thresholds live in the compositor), and this is ~5x cheaper than vmap
+                tangents = [[], [], [], []]
+                for k in range(7):
+                    e = torch.zeros(7, dtype=torch.float64)
+                    e[k] = _FD_STEP
+                    plus, minus = project_at(th + e), project_at(th - e)
+                    for q in range(4):
+                        tangents[q].append((plus[q] - minus[q]) / (2 * _FD_STEP))
+                tangents = [torch.stack(tg, dim=-1) for tg in tangents]
             lead = lambda x: np.moveaxis(x.detach().numpy(), -1, 0)  # noqa: E731  (..., 7) -> (7, ...)
             (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(
                 m2.numpy(), con.numpy(), col.numpy(), self.opac[idx].numpy(), z.numpy(), radii.numpy(),
@@ -187,6 +197,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                 out = level.render_all(cand)
                 objective_c = level.objective(out)
                 if objective_c < objective:
+                    gain = objective - objective_c
                     theta, objective, loss, accepted = cand, objective_c, level.loss(out), True
                     lam = max(lam / 4, 1e-7)
                     break
@@ -194,7 +205,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
             history.append((width, it, loss))
             if progress is not None:
                 progress(width, it, loss)
-            if not accepted or np.abs(step).max() < 1e-6:
+            if not accepted or gain < 1e-5 * objective:
                 break
         T_cur = (delta_sim3(theta, pivot, extent) @ T_cur).detach()
     final = history[-1][2] if history else math.nan

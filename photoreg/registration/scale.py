@@ -15,18 +15,42 @@ import torch
 
 from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
-from ..render import render
+from ..rendering import render
 
 
-def depth_ratio_scale(depth_a, depth_ref_a, conf_a, depth_b, depth_ref_b, conf_b) -> float:
-    """The paper's confidence-weighted depth-ratio scale of model A relative to model B."""
-    da, ra, ca = (np.asarray(x, dtype=np.float64) for x in (depth_a, depth_ref_a, conf_a))
-    db, rb, cb = (np.asarray(x, dtype=np.float64) for x in (depth_b, depth_ref_b, conf_b))
-    va = (ra > 0) & (da > 0) & (ca > 0)
-    vb = (rb > 0) & (db > 0) & (cb > 0)
-    if not va.any() or not vb.any():
-        return float("nan")
-    return float((ca[va] * da[va] / ra[va]).sum() / (cb[vb] * db[vb] / rb[vb]).sum())
+def _depth_ratio_sum(D, Dbar, C, valid, normalize: bool) -> float:
+    """sum(C * D / Dbar) over valid pixels (divided by sum(C) when normalize)."""
+    D, Dbar, C = (np.asarray(x, np.float64) for x in (D, Dbar, C))
+    if not (D.shape == Dbar.shape == C.shape):
+        raise ValueError(f"depth, reference depth and confidence shapes differ: {D.shape}, {Dbar.shape}, {C.shape}")
+    ok = np.isfinite(D) & np.isfinite(Dbar) & np.isfinite(C) & (D > 0) & (Dbar > 0) & (C > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    if not ok.any():
+        raise ValueError("no valid pixels for the depth-ratio scale")
+    num = float((C[ok] * D[ok] / Dbar[ok]).sum())
+    return num / float(C[ok].sum()) if normalize else num
+
+
+def depth_ratio_scale(depth_a, depth_ref_a, conf_a, depth_b, depth_ref_b, conf_b, *, valid_a=None,
+                      valid_b=None, normalize: bool = True) -> float:
+    """Scale s of the B -> A transform from depth maps (PhotoReg, Scale Estimation):
+
+        s = sum(C1 * D1 / D1bar) / sum(C2 * D2 / D2bar)
+
+    D1 = depth_a: model A's rendered depth of image 1; D1bar = depth_ref_a: the foundation
+    model's depth of the same image; C1 = conf_a its confidence; likewise D2, D2bar, C2 for model
+    B's image. D1bar and D2bar must share one scale (both from the same two-view inference).
+
+    Only valid pixels count: finite, D > 0, Dbar > 0, C > 0, and the optional valid_* masks.
+    With normalize=True (default) each sum is divided by its total confidence, i.e. the ratio of
+    the two confidence-weighted mean depth ratios: this equals the paper's expression when the
+    two confidence totals are equal and is unbiased when they are not (different valid areas or
+    confidence levels). normalize=False gives the paper's expression literally.
+    """
+    ra = _depth_ratio_sum(depth_a, depth_ref_a, conf_a, valid_a, normalize)
+    rb = _depth_ratio_sum(depth_b, depth_ref_b, conf_b, valid_b, normalize)
+    return ra / rb
 
 
 def scale_about(center: torch.Tensor, k: float) -> Sim3:
@@ -60,8 +84,11 @@ def depth_ratio_rescale(model_a, model_b, T: Sim3, cameras, *, backend="auto", n
             ratios_num.append((conf, ra.depth.numpy(), ref))
             ratios_den.append((conf, rb.depth.numpy(), ref))
     cat = lambda xs, k: np.concatenate([x[k].reshape(-1) for x in xs])  # noqa: E731
-    s = depth_ratio_scale(cat(ratios_num, 1), cat(ratios_num, 2), cat(ratios_num, 0),
-                          cat(ratios_den, 1), cat(ratios_den, 2), cat(ratios_den, 0))
+    try:
+        s = depth_ratio_scale(cat(ratios_num, 1), cat(ratios_num, 2), cat(ratios_num, 0),
+                              cat(ratios_den, 1), cat(ratios_den, 2), cat(ratios_den, 0))
+    except ValueError:  # no pixel where both models render solidly
+        return ScaleEstimate(float("nan"), None)
     if not np.isfinite(s) or s <= 0:
         return ScaleEstimate(float("nan"), None)
     center = torch.stack([c.center for c in cameras]).mean(0)

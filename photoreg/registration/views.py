@@ -81,7 +81,7 @@ def auto_cameras(model, n: int = 24, width: int = 256, height: int = 192, fov_de
 def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01) -> list[View]:
     import torch
 
-    from ..render import render
+    from ..rendering import render
 
     views = []
     with torch.no_grad():

@@ -55,18 +55,20 @@ def project_covariances(means, cov_world, sh, R, t, intrinsics, *, near: float =
     pc = means @ R.T + t
     x, y, z = pc.unbind(1)
     z = z.clamp_min(near)
-    cov_cam = R @ cov_world @ R.T
+    # R Sigma R^T, then the EWA Jacobian, written out elementwise: much faster than batched 3x3 products
+    cov_cam = torch.einsum("ij,njk,lk->nil", R, cov_world, R)
+    c00, c01, c02 = cov_cam[:, 0, 0], cov_cam[:, 0, 1], cov_cam[:, 0, 2]
+    c11, c12, c22 = cov_cam[:, 1, 1], cov_cam[:, 1, 2], cov_cam[:, 2, 2]
 
     # clamp the Jacobian's view angle (as gsplat does) for Gaussians far outside the image
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     tx = z * torch.clamp(x / z, -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
     ty = z * torch.clamp(y / z, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
-    zero = torch.zeros_like(z)
-    J = torch.stack([fx / z, zero, -fx * tx / (z * z), zero, fy / z, -fy * ty / (z * z)], dim=1).reshape(-1, 2, 3)
-    cov2d = J @ cov_cam @ J.transpose(1, 2)
-    a = cov2d[:, 0, 0] + EPS2D
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + EPS2D
+    j00, j02 = fx / z, -fx * tx / (z * z)
+    j11, j12 = fy / z, -fy * ty / (z * z)
+    a = j00 * j00 * c00 + 2 * j00 * j02 * c02 + j02 * j02 * c22 + EPS2D
+    b = j00 * j11 * c01 + j00 * j12 * c02 + j02 * j11 * c12 + j02 * j12 * c22
+    c = j11 * j11 * c11 + 2 * j11 * j12 * c12 + j12 * j12 * c22 + EPS2D
     det = a * c - b * b
     ok = det > 0
     det_safe = torch.where(ok, det, torch.ones_like(det))

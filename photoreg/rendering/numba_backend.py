@@ -7,42 +7,49 @@ depth image and an alpha image, with the same per-pixel rules as gsplat / INRIA 
 
 Pipeline (gsplat-like):
 
-1. *Binning* (serial numba): per Gaussian, the rectangle of 16x16 tiles its square footprint
-   ``[mean - radius, mean + radius]`` overlaps; a counting sort by tile of the Gaussians taken in
-   depth order gives, per tile, a contiguous list of Gaussian ids sorted front to back
-   (``offsets`` / ``ids``, the "intersection entries").
-2. *Forward* (numba ``prange`` over tiles): per pixel, composite the tile's list, stop early when the
-   transmittance would drop to 1e-4 or below; save the final transmittance and the index of the last
-   composited entry.
-3. *Backward* (numba ``prange`` over tiles): per pixel, walk back to front from the last composited
-   entry, recovering the transmittance by division (as gsplat's ``rasterize_to_pixels`` backward),
-   and accumulate gradients per intersection entry (race-free: one thread owns a tile); a serial,
-   deterministic pass then sums them into per-Gaussian gradients.
+0. *Sort and pack*: Gaussians are sorted by depth once (ties by index) and packed, in that order,
+   into one (N, 16) float64 table (one contiguous row per Gaussian, see ``_P_*``), together with
+   per-Gaussian bounds of the region where alpha can reach 1/255.
+1. *Binning* (numba, parallel stable counting sort): per Gaussian the rectangle of 16x16 tiles
+   its square footprint ``[mean - radius, mean + radius]`` overlaps; per tile a contiguous list of
+   Gaussians front to back (``offsets`` / ``ids``: the "intersection entries").
+2. *Forward* (numba ``prange`` over tiles): each tile walks its list front to back and blends each
+   Gaussian into the tile's pixels that can see it; a pixel stops before the Gaussian that would
+   bring its transmittance to 1e-4 or below, a tile stops when all its pixels have.  The final
+   transmittance and the index of the last composited entry are saved per pixel.
+3. *Backward* (numba ``prange`` over tiles): back to front from the last composited entry,
+   recovering the transmittance by division (as gsplat's ``rasterize_to_pixels`` backward);
+   gradients are written per intersection entry (race-free: one thread owns a tile) and then
+   summed per Gaussian in a fixed order, so results are deterministic.
 
 No per-pixel autograd graph is built: :class:`CompositeFunction` is a ``torch.autograd.Function``
 with the explicit backward.  The kernels work on float64 arrays only (inputs are converted; the
 per-pixel arithmetic is float64 whatever the input dtype), so they are compiled once, and cached on
-disk (``cache=True``; the first call in a fresh checkout compiles for ~15-30 s, later processes load
-the cache in about a second).  Outputs and gradients come back in the input dtype: float64 if any
-float input is float64, else float32.
+disk (``cache=True``): the first call in a fresh checkout compiles for roughly 15-30 s, later
+processes load the cache in about a second.  Outputs and gradients come back in the input dtype:
+float64 if any float input is float64, else float32.
 """
 from __future__ import annotations
 
-import math
-
 import contextlib
+import math
 
 import numba
 import numpy as np
 import torch
 from numba import njit, prange
 
-__all__ = ["composite", "CompositeFunction", "bin_gaussians", "depth_order", "warmup", "TILE_SIZE"]
+__all__ = ["composite", "CompositeFunction", "depth_order", "bin_gaussians", "warmup", "TILE_SIZE"]
 
 TILE_SIZE = 16
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_EPS = 1e-4
+
+# columns of the packed per-Gaussian table
+_P_MX, _P_MY, _P_A, _P_B, _P_C, _P_R, _P_G, _P_BL, _P_OP, _P_Z = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9
+_P_HX, _P_HY, _P_SMAX, _P_DET, _P_INVA, _P_RAD = 10, 11, 12, 13, 14, 15
+_P_COLS = 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -50,10 +57,65 @@ T_EPS = 1e-4
 # --------------------------------------------------------------------------------------------
 
 @njit(parallel=True, cache=True)
-def _bin_kernel(means, radii, tiles_x, tiles_y, tile, n_chunks):
+def _pack_kernel(means, conics, colors, opacities, depths, radii, order):
+    """Row k of the result = the k-th Gaussian front to back (index order[k]).
+
+    Besides the inputs it holds bounds of where alpha >= 1/255 is possible: that needs
+    sigma <= ln(255 o) = smax (stored with a small margin); for a positive definite conic the
+    region is an ellipse with half-extents hx, hy in x and y (det = a c - b^2 > 0).  Other conics
+    get infinite extents and det = -1 (whole tiles are scanned).  Opacities below 1/255 can never
+    reach the threshold: smax = -1 marks them."""
+    n = order.shape[0]
+    P = np.empty((n, _P_COLS), np.float64)
+    for k in prange(n):
+        g = order[k]
+        o = opacities[g]
+        a = conics[g, 0]
+        b = conics[g, 1]
+        c = conics[g, 2]
+        P[k, _P_MX] = means[g, 0]
+        P[k, _P_MY] = means[g, 1]
+        P[k, _P_A] = a
+        P[k, _P_B] = b
+        P[k, _P_C] = c
+        P[k, _P_R] = colors[g, 0]
+        P[k, _P_G] = colors[g, 1]
+        P[k, _P_BL] = colors[g, 2]
+        P[k, _P_OP] = o
+        P[k, _P_Z] = depths[g]
+        P[k, _P_RAD] = radii[g]
+        if not (o >= ALPHA_MIN):
+            P[k, _P_HX] = 0.0
+            P[k, _P_HY] = 0.0
+            P[k, _P_SMAX] = -1.0
+            P[k, _P_DET] = -1.0
+            P[k, _P_INVA] = 0.0
+            continue
+        smax = math.log(o / ALPHA_MIN)
+        smax = smax + 1e-6 + 1e-9 * abs(smax)
+        det = a * c - b * b
+        if a > 0.0 and c > 0.0 and det > 0.0:
+            hx = math.sqrt(2.0 * smax * c / det)
+            hy = math.sqrt(2.0 * smax * a / det)
+            inva = 1.0 / a
+        else:
+            hx = np.inf
+            hy = np.inf
+            det = -1.0
+            inva = 0.0
+        P[k, _P_HX] = hx
+        P[k, _P_HY] = hy
+        P[k, _P_SMAX] = smax
+        P[k, _P_DET] = det
+        P[k, _P_INVA] = inva
+    return P
+
+
+@njit(parallel=True, cache=True)
+def _bin_kernel(P, tiles_x, tiles_y, tile, n_chunks):
     """Stable counting sort of the (tile, Gaussian) intersection entries, in parallel chunks.
 
-    The Gaussians must already be in depth order (index = depth rank).  Returns
+    Rows of P are in depth order (row index = depth rank).  Returns
 
     * ``offsets`` (n_tiles + 1,) int64 and ``ids`` (M,) int32: the Gaussians of tile t, front to
       back, are ``ids[offsets[t]:offsets[t+1]]`` (tile ``t = ty * tiles_x + tx``), ascending;
@@ -63,42 +125,41 @@ def _bin_kernel(means, radii, tiles_x, tiles_y, tile, n_chunks):
 
     The result does not depend on ``n_chunks``.
     """
-    n = means.shape[0]
+    n = P.shape[0]
     n_tiles = tiles_x * tiles_y
-    rect = np.zeros((n, 4), np.int64)  # per depth rank: x0, x1, y0, y1 (half-open)
+    rect = np.zeros((n, 4), np.int64)  # per Gaussian: x0, x1, y0, y1 (half-open tile ranges)
     ntk = np.zeros(n, np.int64)
-    for k in prange(n):
-        r = float(radii[k])
-        mx = float(means[k, 0])
-        my = float(means[k, 1])
-        if not (r > 0.0) or not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(r)):
-            continue
-        # tile tx takes part iff  mx - r < tile*(tx+1)  and  mx + r > tile*tx
-        fx0 = math.floor((mx - r) / tile)
-        fx1 = math.ceil((mx + r) / tile)
-        fy0 = math.floor((my - r) / tile)
-        fy1 = math.ceil((my + r) / tile)
-        x0 = int(min(max(fx0, 0.0), float(tiles_x)))
-        x1 = int(min(max(fx1, 0.0), float(tiles_x)))
-        y0 = int(min(max(fy0, 0.0), float(tiles_y)))
-        y1 = int(min(max(fy1, 0.0), float(tiles_y)))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        rect[k, 0] = x0
-        rect[k, 1] = x1
-        rect[k, 2] = y0
-        rect[k, 3] = y1
-        ntk[k] = (x1 - x0) * (y1 - y0)
-    goff = np.zeros(n + 1, np.int64)
-    for k in range(n):
-        goff[k + 1] = goff[k] + ntk[k]
     chunk = (n + n_chunks - 1) // n_chunks
     hist = np.zeros((n_chunks, n_tiles), np.int64)
     for ch in prange(n_chunks):
         for k in range(ch * chunk, min(n, (ch + 1) * chunk)):
-            for ty in range(rect[k, 2], rect[k, 3]):
-                for tx in range(rect[k, 0], rect[k, 1]):
+            r = P[k, _P_RAD]
+            mx = P[k, _P_MX]
+            my = P[k, _P_MY]
+            if not (r > 0.0) or not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(r)):
+                continue
+            # tile tx takes part iff  mx - r < tile*(tx+1)  and  mx + r > tile*tx
+            fx0 = math.floor((mx - r) / tile)
+            fx1 = math.ceil((mx + r) / tile)
+            fy0 = math.floor((my - r) / tile)
+            fy1 = math.ceil((my + r) / tile)
+            x0 = int(min(max(fx0, 0.0), float(tiles_x)))
+            x1 = int(min(max(fx1, 0.0), float(tiles_x)))
+            y0 = int(min(max(fy0, 0.0), float(tiles_y)))
+            y1 = int(min(max(fy1, 0.0), float(tiles_y)))
+            if x1 <= x0 or y1 <= y0:
+                continue
+            rect[k, 0] = x0
+            rect[k, 1] = x1
+            rect[k, 2] = y0
+            rect[k, 3] = y1
+            ntk[k] = (x1 - x0) * (y1 - y0)
+            for ty in range(y0, y1):
+                for tx in range(x0, x1):
                     hist[ch, ty * tiles_x + tx] += 1
+    goff = np.zeros(n + 1, np.int64)
+    for k in range(n):
+        goff[k + 1] = goff[k] + ntk[k]
     offsets = np.zeros(n_tiles + 1, np.int64)
     base = np.empty((n_chunks, n_tiles), np.int64)
     for t in range(n_tiles):
@@ -125,43 +186,6 @@ def _bin_kernel(means, radii, tiles_x, tiles_y, tile, n_chunks):
     return offsets, ids, slot, goff
 
 
-@njit(parallel=True, cache=True)
-def _extent_kernel(conics, opacities):
-    """Per Gaussian: (hx, hy, smax, det).  alpha >= 1/255 needs sigma <= ln(255 o) = smax (kept
-    with a small margin); for a positive definite conic that region is an ellipse whose
-    half-extents in x and y are hx, hy (det = a c - b^2 > 0).  Other conics get infinite extents
-    and det = -1 (the whole tile is scanned).
-    Opacities below 1/255 never reach the alpha threshold: smax = -1 marks them."""
-    n = conics.shape[0]
-    ext = np.empty((n, 4), np.float64)
-    for g in prange(n):
-        o = float(opacities[g])
-        a = float(conics[g, 0])
-        b = float(conics[g, 1])
-        c = float(conics[g, 2])
-        if not (o >= ALPHA_MIN):
-            ext[g, 0] = 0.0
-            ext[g, 1] = 0.0
-            ext[g, 2] = -1.0
-            ext[g, 3] = 0.0
-            continue
-        smax = math.log(o / ALPHA_MIN)
-        smax = smax + 1e-6 + 1e-9 * abs(smax)
-        det = a * c - b * b
-        if a > 0.0 and c > 0.0 and det > 0.0:
-            hx = math.sqrt(2.0 * smax * c / det)
-            hy = math.sqrt(2.0 * smax * a / det)
-        else:
-            hx = np.inf
-            hy = np.inf
-            det = -1.0
-        ext[g, 0] = hx
-        ext[g, 1] = hy
-        ext[g, 2] = smax
-        ext[g, 3] = det
-    return ext
-
-
 @njit(cache=True)
 def _pixel_box(mx, my, hx, hy, i0, i1, j0, j1):
     """Pixel rows [r0, r1) and columns [q0, q1) of the tile [i0,i1)x[j0,j1) that can see the
@@ -178,18 +202,19 @@ def _pixel_box(mx, my, hx, hy, i0, i1, j0, j1):
 
 
 @njit(cache=True)
-def _row_span(dy, mx, ca, cb, det, smax, q0, q1):
+def _row_span(dy, mx, cb, det, inva, smax, q0, q1):
     """Columns [lo, hi) of [q0, q1) where sigma <= smax can hold on a row at offset dy (one pixel
     of slack each side); the whole range if the conic is not positive definite."""
     if det <= 0.0:
         return q0, q1
-    disc = 2.0 * ca * smax - det * dy * dy
+    disc = 2.0 * smax - det * inva * dy * dy  # (2 a smax - det dy^2) / a
     if disc < 0.0:
         return q0, q0
-    sq = math.sqrt(disc)
-    # dx = px - mx in [(-b dy - sq)/a, (-b dy + sq)/a];  column j has px = j + 0.5
-    x_lo = mx + (-cb * dy - sq) / ca - 0.5
-    x_hi = mx + (-cb * dy + sq) / ca - 0.5
+    sq = math.sqrt(disc * inva)  # sqrt(2 a smax - det dy^2) / a
+    # dx = px - mx in [(-b dy)/a - sq, (-b dy)/a + sq];  column j has px = j + 0.5
+    xc = mx - cb * dy * inva - 0.5
+    x_lo = xc - sq
+    x_hi = xc + sq
     if not (abs(x_lo) < 1e15 and abs(x_hi) < 1e15):
         return q0, q1
     lo = max(float(q0), math.floor(x_lo) - 1.0)
@@ -200,13 +225,13 @@ def _row_span(dy, mx, ca, cb, det, smax, q0, q1):
 
 
 @njit(parallel=True, cache=True)
-def _forward_kernel(means, conics, colors, opacities, depths, background, offsets, ids, ext,
-                    width, height, tiles_x, tiles_y, tile, rgb, depth_out, t_final, last):
-    n_tiles = tiles_x * tiles_y
-    bg0 = float(background[0])
-    bg1 = float(background[1])
-    bg2 = float(background[2])
-    for t in prange(n_tiles):
+def _forward_kernel(P, background, offsets, ids, tile_order, width, height, tiles_x, tile,
+                    rgb, depth_out, t_final, last):
+    bg0 = background[0]
+    bg1 = background[1]
+    bg2 = background[2]
+    for it in prange(tile_order.shape[0]):
+        t = tile_order[it]
         ty = t // tiles_x
         tx = t - ty * tiles_x
         start = offsets[t]
@@ -224,34 +249,35 @@ def _forward_kernel(means, conics, colors, opacities, depths, background, offset
         n_done = 0
         for k in range(end - start):
             g = ids[start + k]
-            smax = ext[g, 2]
+            smax = P[g, _P_SMAX]
             if smax < 0.0:
                 continue
-            mx = float(means[g, 0])
-            my = float(means[g, 1])
-            r0, r1, q0, q1 = _pixel_box(mx, my, ext[g, 0], ext[g, 1], i0, i1, j0, j1)
+            mx = P[g, _P_MX]
+            my = P[g, _P_MY]
+            r0, r1, q0, q1 = _pixel_box(mx, my, P[g, _P_HX], P[g, _P_HY], i0, i1, j0, j1)
             if r1 <= r0:
                 continue
-            ca = float(conics[g, 0])
-            cb = float(conics[g, 1])
-            cc = float(conics[g, 2])
-            o = float(opacities[g])
-            cr = float(colors[g, 0])
-            cg = float(colors[g, 1])
-            cbl = float(colors[g, 2])
-            z = float(depths[g])
-            det = ext[g, 3]
+            ca = P[g, _P_A]
+            cb = P[g, _P_B]
+            cc = P[g, _P_C]
+            o = P[g, _P_OP]
+            cr = P[g, _P_R]
+            cg = P[g, _P_G]
+            cbl = P[g, _P_BL]
+            z = P[g, _P_Z]
+            det = P[g, _P_DET]
+            inva = P[g, _P_INVA]
             for i in range(r0, r1):
                 dy = (i + 0.5) - my
                 base = (i - i0) * tw - j0
-                s0, s1 = _row_span(dy, mx, ca, cb, det, smax, q0, q1)
+                s0, s1 = _row_span(dy, mx, cb, det, inva, smax, q0, q1)
                 for j in range(s0, s1):
                     p = base + j
                     if done[p]:
                         continue
                     dx = (j + 0.5) - mx
                     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0.0 or sigma > smax:
+                    if not (sigma >= 0.0 and sigma <= smax):  # also skips NaN
                         continue
                     alpha = min(ALPHA_MAX, o * math.exp(-sigma))
                     if alpha < ALPHA_MIN:
@@ -284,19 +310,18 @@ def _forward_kernel(means, conics, colors, opacities, depths, background, offset
 
 
 @njit(parallel=True, cache=True)
-def _backward_kernel(means, conics, colors, opacities, depths, background, offsets, ids, slot, ext,
-                     width, height, tiles_x, tiles_y, tile, t_final, last,
-                     g_rgb, g_depth, g_alpha, entry_grad):
+def _backward_kernel(P, background, offsets, ids, slot, tile_order, width, height, tiles_x, tile,
+                     t_final, last, g_rgb, g_depth, g_alpha, entry_grad):
     """Per intersection entry gradients, entry_grad[slot[e]] = dL/d(mx, my, a, b, c, r, g, b, o, z)
     for tile-major entry e (stored in the Gaussian-major layout, see _bin_kernel).
 
-    entry_grad must be zero-initialised.  Walks each tile's list back to front from the last
+    entry_grad must be zero-initialised.  Each tile walks its list back to front from its last
     composited entry; per pixel the transmittance before a Gaussian is recovered by division."""
-    n_tiles = tiles_x * tiles_y
-    bg0 = float(background[0])
-    bg1 = float(background[1])
-    bg2 = float(background[2])
-    for t in prange(n_tiles):
+    bg0 = background[0]
+    bg1 = background[1]
+    bg2 = background[2]
+    for it in prange(tile_order.shape[0]):
+        t = tile_order[it]
         ty = t // tiles_x
         tx = t - ty * tiles_x
         start = offsets[t]
@@ -308,16 +333,14 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
         npix = (i1 - i0) * tw
         T = np.empty(npix, np.float64)
         A = np.zeros((npix, 4), np.float64)  # colour and depth accumulated behind (incl. bg)
-        G = np.empty((npix, 5), np.float64)  # dL/d(r, g, b, depth, alpha) and T_final
-        TF = np.empty(npix, np.float64)
+        G = np.empty((npix, 6), np.float64)  # dL/d(r, g, b, depth), dL/dalpha * T_final
         lk = np.empty(npix, np.int32)
         kmax = -1
         for i in range(i0, i1):
             for j in range(j0, j1):
                 p = (i - i0) * tw + (j - j0)
-                tf = float(t_final[i, j])
+                tf = t_final[i, j]
                 T[p] = tf
-                TF[p] = tf
                 A[p, 0] = tf * bg0
                 A[p, 1] = tf * bg1
                 A[p, 2] = tf * bg2
@@ -325,27 +348,29 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
                 G[p, 1] = g_rgb[i, j, 1]
                 G[p, 2] = g_rgb[i, j, 2]
                 G[p, 3] = g_depth[i, j]
-                G[p, 4] = g_alpha[i, j]
+                G[p, 4] = g_alpha[i, j] * tf
                 lk[p] = last[i, j]
                 kmax = max(kmax, last[i, j])
         for k in range(kmax, -1, -1):
             g = ids[start + k]
-            smax = ext[g, 2]
+            smax = P[g, _P_SMAX]
             if smax < 0.0:
                 continue
-            mx = float(means[g, 0])
-            my = float(means[g, 1])
-            r0, r1, q0, q1 = _pixel_box(mx, my, ext[g, 0], ext[g, 1], i0, i1, j0, j1)
+            mx = P[g, _P_MX]
+            my = P[g, _P_MY]
+            r0, r1, q0, q1 = _pixel_box(mx, my, P[g, _P_HX], P[g, _P_HY], i0, i1, j0, j1)
             if r1 <= r0:
                 continue
-            ca = float(conics[g, 0])
-            cb = float(conics[g, 1])
-            cc = float(conics[g, 2])
-            o = float(opacities[g])
-            cr = float(colors[g, 0])
-            cg = float(colors[g, 1])
-            cbl = float(colors[g, 2])
-            z = float(depths[g])
+            ca = P[g, _P_A]
+            cb = P[g, _P_B]
+            cc = P[g, _P_C]
+            o = P[g, _P_OP]
+            cr = P[g, _P_R]
+            cg = P[g, _P_G]
+            cbl = P[g, _P_BL]
+            z = P[g, _P_Z]
+            det = P[g, _P_DET]
+            inva = P[g, _P_INVA]
             v_mx = 0.0
             v_my = 0.0
             v_a = 0.0
@@ -356,18 +381,17 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
             v_bl = 0.0
             v_o = 0.0
             v_z = 0.0
-            det = ext[g, 3]
             for i in range(r0, r1):
                 dy = (i + 0.5) - my
                 base = (i - i0) * tw - j0
-                s0, s1 = _row_span(dy, mx, ca, cb, det, smax, q0, q1)
+                s0, s1 = _row_span(dy, mx, cb, det, inva, smax, q0, q1)
                 for j in range(s0, s1):
                     p = base + j
                     if lk[p] < k:
                         continue
                     dx = (j + 0.5) - mx
                     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0.0 or sigma > smax:
+                    if not (sigma >= 0.0 and sigma <= smax):  # also skips NaN
                         continue
                     vis = math.exp(-sigma)
                     og = o * vis
@@ -385,9 +409,10 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
                     v_g += w * gc1
                     v_bl += w * gc2
                     v_z += w * gd
-                    v_alpha = (gc0 * (Tk * cr - A[p, 0] * ra) + gc1 * (Tk * cg - A[p, 1] * ra)
-                               + gc2 * (Tk * cbl - A[p, 2] * ra) + gd * (Tk * z - A[p, 3] * ra)
-                               + G[p, 4] * TF[p] * ra)
+                    # d(rgb, depth, alpha)/d alpha_k: T_k x_k - (what lies behind) / (1 - alpha_k)
+                    v_alpha = (Tk * (gc0 * cr + gc1 * cg + gc2 * cbl + gd * z)
+                               - ra * (gc0 * A[p, 0] + gc1 * A[p, 1] + gc2 * A[p, 2]
+                                       + gd * A[p, 3] - G[p, 4]))
                     A[p, 0] += w * cr
                     A[p, 1] += w * cg
                     A[p, 2] += w * cbl
@@ -414,16 +439,17 @@ def _backward_kernel(means, conics, colors, opacities, depths, background, offse
             entry_grad[e, 9] = v_z
 
 
-
 @njit(parallel=True, cache=True)
-def _scatter_kernel(entry_grad, goff, n):
-    """Per-Gaussian gradients: segmented sums of the Gaussian-major entry gradients (fixed order,
-    so the result is deterministic)."""
+def _scatter_kernel(entry_grad, goff, order):
+    """Per-Gaussian gradients (original indexing): segmented sums of the Gaussian-major entry
+    gradients, in a fixed order, so the result is deterministic."""
+    n = order.shape[0]
     out = np.zeros((n, 10), np.float64)
     for k in prange(n):
+        g = order[k]
         for s in range(goff[k], goff[k + 1]):
             for q in range(10):
-                out[k, q] += entry_grad[s, q]
+                out[g, q] += entry_grad[s, q]
     return out
 
 
@@ -431,51 +457,9 @@ def _scatter_kernel(entry_grad, goff, n):
 # python wrappers
 # --------------------------------------------------------------------------------------------
 
-def _np(x, dtype):
-    tdt = torch.float64 if dtype == np.float64 else torch.float32
-    return np.ascontiguousarray(x.detach().to(device="cpu", dtype=tdt).numpy())
-
-
-def depth_order(depths):
-    """Front-to-back order: argsort of depth ascending, ties broken by index (= a stable sort),
-    NaN depths last.
-
-    When the depths are float32 values (also float32 values held in float64), (depth, index) is
-    packed into one unique int64 key, so numpy's fast unstable sort gives the stable order."""
-    d = np.asarray(depths)
-    n = d.shape[0]
-    if n < 2:
-        return np.arange(n, dtype=np.int64)
-    d32 = d.astype(np.float32)
-    if d.dtype == np.float32 or np.array_equal(d32, d, equal_nan=True):
-        d32 = d32 + np.float32(0.0)  # -0.0 -> +0.0
-        bits = d32.view(np.int32).astype(np.int64)
-        bits = np.where(bits < 0, bits ^ 0x7FFFFFFF, bits)  # order-preserving for negatives
-        bits = np.where(np.isnan(d32), np.int64(0x7FFFFFFF), bits)
-        return np.argsort((bits << 32) | np.arange(n, dtype=np.int64))
-    return np.argsort(d, kind="stable").astype(np.int64)
-
-
-def bin_gaussians(means2d, radii, width, height, tile=TILE_SIZE):
-    """Tile binning of numpy float64 arrays of Gaussians already sorted front to back.
-
-    Returns a dict with ``offsets`` (n_tiles+1,), ``ids`` (M,): tile t's Gaussians, front to back,
-    are ``ids[offsets[t]:offsets[t+1]]`` (t = ty * tiles_x + tx); ``slot`` (M,) and ``goff``
-    (N+1,): the Gaussian-major layout used for the gradients; ``tiles_x``, ``tiles_y``.
-
-    Gaussians with ``radius <= 0`` (or non-finite mean / radius) are skipped.  A Gaussian takes
-    part in tile (tx, ty) iff its footprint ``[mean - radius, mean + radius]^2`` overlaps the
-    tile's open square ``(tile*tx, tile*(tx+1)) x (tile*ty, tile*(ty+1))``.
-    """
-    tiles_x = (int(width) + tile - 1) // tile
-    tiles_y = (int(height) + tile - 1) // tile
-    offsets, ids, slot, goff = _bin_kernel(means2d, radii, tiles_x, tiles_y, tile, _N_CHUNKS)
-    return dict(offsets=offsets, ids=ids, slot=slot, goff=goff, tiles_x=tiles_x, tiles_y=tiles_y)
-
-
 _N_CHUNKS = 16
-# below this much work (pixels + intersection entries) the kernels run on one thread: launching
-# the thread team costs more than it saves, and far more when the cores are oversubscribed
+# below this much work (4 x Gaussians + pixels, or entries + pixels) the kernels run on one
+# thread: starting the thread team costs more than it saves, far more on oversubscribed cores
 SERIAL_WORK = 1 << 15
 
 
@@ -492,6 +476,92 @@ def _threads_for(work):
         numba.set_num_threads(prev)
 
 
+def _np64(x, shape):
+    """float64 C-contiguous numpy copy (or view) of a tensor.  Converted in numpy: torch's
+    multi-threaded dtype conversion is much slower on small, busy machines."""
+    x = x.detach()
+    if x.device.type != "cpu":
+        x = x.cpu()
+    try:
+        a = x.numpy()
+    except (TypeError, RuntimeError):  # dtypes numpy lacks (bfloat16...)
+        a = x.to(torch.float64).numpy()
+    return np.ascontiguousarray(a.reshape(shape), dtype=np.float64)
+
+
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.float16: np.float16}
+
+
+def _to_torch(a, dtype, device):
+    npd = _NP_DTYPES.get(dtype)
+    if npd is not None:
+        t = torch.from_numpy(np.ascontiguousarray(a, dtype=npd))
+    else:
+        t = torch.from_numpy(np.ascontiguousarray(a)).to(dtype)
+    return t if device.type == "cpu" else t.to(device)
+
+
+def depth_order(depths):
+    """Front-to-back order: argsort of depth ascending, ties broken by index (= a stable sort),
+    NaN depths last.
+
+    When the depths are float32 values (also float32 values held in float64), (depth, index) is
+    packed into one unique int64 key, so numpy's fast unstable sort gives the stable order."""
+    d = np.asarray(depths)
+    n = d.shape[0]
+    if n < 2:
+        return np.arange(n, dtype=np.int64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d32 = d.astype(np.float32)
+    if d.dtype == np.float32 or np.array_equal(d32, d, equal_nan=True):
+        d32 = d32 + np.float32(0.0)  # -0.0 -> +0.0
+        bits = d32.view(np.int32).astype(np.int64)
+        bits = np.where(bits < 0, bits ^ 0x7FFFFFFF, bits)  # order-preserving for negatives
+        bits = np.where(np.isnan(d32), np.int64(0x7FFFFFFF), bits)
+        return np.argsort((bits << 32) | np.arange(n, dtype=np.int64))
+    return np.argsort(d, kind="stable").astype(np.int64)
+
+
+def _prepare(means2d, conics, colors, opacities, depths, radii):
+    n = means2d.shape[0]
+    dp = _np64(depths, (n,))
+    order = depth_order(dp)
+    P = _pack_kernel(_np64(means2d, (n, 2)), _np64(conics, (n, 3)), _np64(colors, (n, 3)),
+                     _np64(opacities, (n,)), dp, _np64(radii, (n,)), order)
+    return order, P
+
+
+def bin_gaussians(means2d, radii, depths, width, height):
+    """Tile binning (for inspection and tests).  Takes tensors; returns a dict with ``order``
+    (N,) the depth order, ``offsets`` (n_tiles+1,) and ``ids`` (M,): tile t's Gaussians, front to
+    back, are ``order[ids[offsets[t]:offsets[t+1]]]`` (t = ty * tiles_x + tx), and ``tiles_x``,
+    ``tiles_y``.
+
+    Gaussians with ``radius <= 0`` (or non-finite mean / radius) are skipped.  A Gaussian takes
+    part in tile (tx, ty) iff its footprint ``[mean - radius, mean + radius]^2`` overlaps the
+    tile's open square ``(16 tx, 16 (tx+1)) x (16 ty, 16 (ty+1))``.
+    """
+    n = means2d.shape[0]
+    z = torch.ones(n, 3, dtype=torch.float64)
+    order, P = _prepare(means2d, z, z, z[:, 0], depths, radii)
+    tiles_x = (int(width) + TILE_SIZE - 1) // TILE_SIZE
+    tiles_y = (int(height) + TILE_SIZE - 1) // TILE_SIZE
+    offsets, ids, _, _ = _bin_kernel(P, tiles_x, tiles_y, TILE_SIZE, _N_CHUNKS)
+    return dict(order=order, offsets=offsets, ids=ids, tiles_x=tiles_x, tiles_y=tiles_y)
+
+
+def _tile_order(n_tiles):
+    """Tiles in a scattered order (t = i * stride mod n_tiles, stride ~ 0.618 n_tiles and coprime
+    with it), so that the contiguous blocks of iterations numba hands to each thread cover the
+    whole image rather than bands of it (better balance when the scene is uneven)."""
+    if n_tiles <= 2:
+        return np.arange(n_tiles, dtype=np.int64)
+    stride = max(1, int(round(0.6180339887 * n_tiles)))
+    while math.gcd(stride, n_tiles) != 1:
+        stride += 1
+    return (np.arange(n_tiles, dtype=np.int64) * stride) % n_tiles
+
+
 def _float_dtype(*tensors):
     for t in tensors:
         if t is not None and t.dtype == torch.float64:
@@ -506,61 +576,43 @@ class CompositeFunction(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, depths, radii, width, height, background):
         width = int(width)
         height = int(height)
+        if width < 0 or height < 0:
+            raise ValueError(f"image size must be non-negative, got {width}x{height}")
         tdtype = _float_dtype(means2d, conics, colors, opacities, depths, background)
         device = means2d.device
         n = means2d.shape[0]
-        # kernels are compiled once, for float64 arrays (the per-pixel arithmetic is float64 anyway)
-        f64 = np.float64
-        dp = _np(depths.reshape(n), f64)
-        order = depth_order(dp)
-        # everything below works in depth-rank order (index k = k-th Gaussian front to back)
-        m = np.ascontiguousarray(_np(means2d.reshape(n, 2), f64)[order])
-        cn = np.ascontiguousarray(_np(conics.reshape(n, 3), f64)[order])
-        col = np.ascontiguousarray(_np(colors.reshape(n, 3), f64)[order])
-        op = np.ascontiguousarray(_np(opacities.reshape(n), f64)[order])
-        rd = np.ascontiguousarray(_np(radii.reshape(n), f64)[order])
-        dp = np.ascontiguousarray(dp[order])
-        bg = np.zeros(3, f64) if background is None else _np(background.reshape(3), f64)
-
-        rgb = np.empty((height, width, 3), f64)
-        dep = np.empty((height, width), f64)
-        tf = np.empty((height, width), f64)
+        bg = np.zeros(3) if background is None else _np64(background, (3,))
+        tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
+        tiles_y = (height + TILE_SIZE - 1) // TILE_SIZE
+        rgb = np.empty((height, width, 3))
+        dep = np.empty((height, width))
+        tf = np.empty((height, width))
         last = np.empty((height, width), np.int32)
         with _threads_for(4 * n + width * height):
-            bins = bin_gaussians(m, rd, width, height)
-            offsets, ids = bins["offsets"], bins["ids"]
-            tiles_x, tiles_y = bins["tiles_x"], bins["tiles_y"]
-            ext = _extent_kernel(cn, op) if n > 0 else np.zeros((0, 4), np.float64)
+            order, P = _prepare(means2d, conics, colors, opacities, depths, radii)
+            offsets, ids, slot, goff = _bin_kernel(P, tiles_x, tiles_y, TILE_SIZE, _N_CHUNKS)
+            tile_order = _tile_order(tiles_x * tiles_y)
             if width > 0 and height > 0:
-                _forward_kernel(m, cn, col, op, dp, bg, offsets, ids, ext, width, height,
-                                tiles_x, tiles_y, TILE_SIZE, rgb, dep, tf, last)
+                _forward_kernel(P, bg, offsets, ids, tile_order, width, height, tiles_x,
+                                TILE_SIZE, rgb, dep, tf, last)
 
-        ctx.order = order
-        ctx.saved = (m, cn, col, op, dp, bg, bins, ext, tf, last, width, height,
-                     tiles_x, tiles_y, n)
+        ctx.saved = (P, bg, order, offsets, ids, slot, goff, tile_order, tf, last, width, height,
+                     tiles_x, tiles_y)
         ctx.has_bg = background is not None
-        ctx.in_dtypes = tuple(x.dtype for x in (means2d, conics, colors, opacities, depths))
-        ctx.in_shapes = tuple(x.shape for x in (means2d, conics, colors, opacities, depths))
+        ctx.in_meta = tuple((x.dtype, x.shape) for x in (means2d, conics, colors, opacities, depths))
         ctx.bg_dtype = background.dtype if background is not None else None
         ctx.device = device
-        ctx.out_dtype = tdtype
-        rgb_t = torch.from_numpy(rgb).to(device=device, dtype=tdtype)
-        dep_t = torch.from_numpy(dep).to(device=device, dtype=tdtype)
-        alpha_t = torch.from_numpy(1.0 - tf).to(device=device, dtype=tdtype)
-        return rgb_t, dep_t, alpha_t
+        return tuple(_to_torch(a, tdtype, device) for a in (rgb, dep, 1.0 - tf))
 
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_alpha):
-        (m, cn, col, op, dp, bg, bins, ext, tf, last, width, height,
-         tiles_x, tiles_y, n) = ctx.saved
-        ids = bins["ids"]
-        ndtype = np.float64
+        (P, bg, order, offsets, ids, slot, goff, tile_order, tf, last, width, height,
+         tiles_x, tiles_y) = ctx.saved
+        n = P.shape[0]
         needs = ctx.needs_input_grad
 
         def prep(g, shape):
-            if g is None:
-                return np.zeros(shape, ndtype)
-            return _np(g.reshape(shape), ndtype)
+            return np.zeros(shape) if g is None else _np64(g, shape)
 
         grb = prep(g_rgb, (height, width, 3))
         gdp = prep(g_depth, (height, width))
@@ -568,34 +620,28 @@ class CompositeFunction(torch.autograd.Function):
 
         M = ids.shape[0]
         if M > 0 and width > 0 and height > 0 and any(needs[:5]):
-            entry = np.zeros((M, 10), ndtype)
+            entry = np.zeros((M, 10))
             with _threads_for(M + width * height):
-                _backward_kernel(m, cn, col, op, dp, bg, bins["offsets"], ids, bins["slot"], ext,
-                                 width, height, tiles_x, tiles_y, TILE_SIZE, tf, last,
-                                 grb, gdp, gal, entry)
-                per_rank = _scatter_kernel(entry, bins["goff"], n)
-            per = np.empty_like(per_rank)
-            per[ctx.order] = per_rank
+                _backward_kernel(P, bg, offsets, ids, slot, tile_order, width, height, tiles_x,
+                                 TILE_SIZE, tf, last, grb, gdp, gal, entry)
+                per = _scatter_kernel(entry, goff, order)
+            del entry
         else:
-            per = np.zeros((n, 10), np.float64)
-        per_t = torch.from_numpy(per)
+            per = np.zeros((n, 10))
 
         def out(sl, idx):
             if not needs[idx]:
                 return None
-            g = per_t[:, sl].to(dtype=ctx.in_dtypes[idx], device=ctx.device)
-            return g.reshape(ctx.in_shapes[idx])
+            dtype, shape = ctx.in_meta[idx]
+            return _to_torch(per[:, sl], dtype, ctx.device).reshape(shape)
 
-        gm = out(slice(0, 2), 0)
-        gcn = out(slice(2, 5), 1)
-        gcol = out(slice(5, 8), 2)
-        gop = out(slice(8, 9), 3)
-        gdz = out(slice(9, 10), 4)
+        grads = [out(slice(0, 2), 0), out(slice(2, 5), 1), out(slice(5, 8), 2),
+                 out(slice(8, 9), 3), out(slice(9, 10), 4)]
         gbg = None
         if ctx.has_bg and needs[8]:
-            gbg = (torch.from_numpy(tf)[..., None] * torch.from_numpy(grb)).sum(dim=(0, 1))
-            gbg = gbg.to(dtype=ctx.bg_dtype, device=ctx.device)
-        return gm, gcn, gcol, gop, gdz, None, None, None, gbg
+            gbg = np.einsum("ij,ijc->c", tf, grb)
+            gbg = _to_torch(gbg, ctx.bg_dtype, ctx.device)
+        return (*grads, None, None, None, gbg)
 
 
 def composite(means2d, conics, colors, opacities, depths, radii, width, height, background=None):
@@ -604,8 +650,8 @@ def composite(means2d, conics, colors, opacities, depths, radii, width, height, 
     means2d (N,2) pixel coords (pixel (row i, col j) has centre (j+0.5, i+0.5));
     conics (N,3) = (a, b, c) of the inverse 2D covariance [[a, b], [b, c]];
     colors (N,3); opacities (N,) in [0,1]; depths (N,) camera z > 0 (sorting key, front to back,
-    and the depth output); radii (N,) pixel radius of the square footprint, <= 0 means culled.
-    background (3,) or None (= black).
+    ties by index, and the depth output); radii (N,) pixel radius of the square footprint,
+    <= 0 means culled. background (3,) or None (= black).
 
     Returns rgb (H,W,3), depth (H,W) = sum_i T_i alpha_i z_i (not normalised by alpha) and
     alpha (H,W) = 1 - T_final, in float64 if any float input is float64, else float32.
@@ -613,9 +659,9 @@ def composite(means2d, conics, colors, opacities, depths, radii, width, height, 
 
     Per pixel (gsplat / INRIA 3DGS rules): sigma = 0.5*(a dx^2 + c dy^2) + b dx dy with
     d = pixel_centre - mean; skip if sigma < 0; alpha = min(0.99, opacity*exp(-sigma)); skip if
-    alpha < 1/255; stop (without compositing it) once T*(1-alpha) <= 1e-4.  A Gaussian takes part
-    in a 16x16 tile iff its footprint [mean-radius, mean+radius]^2 overlaps the tile (open
-    intervals: touching edges do not count).
+    alpha < 1/255; stop (without compositing it) at the first Gaussian with T*(1-alpha) <= 1e-4.
+    A Gaussian takes part in a 16x16 tile iff its footprint [mean-radius, mean+radius]^2 overlaps
+    the tile (open squares: a footprint that only touches a tile's edge does not count).
     """
     return CompositeFunction.apply(means2d, conics, colors, opacities, depths, radii,
                                    int(width), int(height), background)

@@ -1,0 +1,66 @@
+"""Forward-mode compositor (render/jvp.py) against reverse-mode autograd through the dense reference."""
+
+import numpy as np
+import torch
+
+from photoreg.rendering.jvp import composite_jvp
+from photoreg.rendering.torch_backend import composite_dense
+
+
+def _scene(n=40, w=37, h=29, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    means2d = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([w, h], dtype=torch.float64)
+    s = 1.5 + 3 * torch.rand(n, 2, generator=g, dtype=torch.float64)
+    rho = 0.6 * (torch.rand(n, generator=g, dtype=torch.float64) - 0.5)
+    a, c, b = s[:, 0] ** 2, s[:, 1] ** 2, rho * s[:, 0] * s[:, 1]
+    det = a * c - b * b
+    conics = torch.stack([c / det, -b / det, a / det], 1)
+    colors = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    opac = 0.3 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64)
+    depths = 1 + 5 * torch.rand(n, generator=g, dtype=torch.float64)
+    radii = torch.ceil(3 * s.max(1).values)
+    return means2d, conics, colors, opac, depths, radii, w, h
+
+
+def test_forward_matches_dense_and_tangents_match_autograd():
+    means2d, conics, colors, opac, depths, radii, w, h = _scene()
+    P = 3
+    g = torch.Generator().manual_seed(1)
+    tangents = [torch.randn(P, *x.shape, generator=g, dtype=torch.float64) for x in (means2d, conics, colors, depths)]
+    tangents[1] = tangents[1] * 0.01  # keep conic perturbations small relative to the conics
+
+    (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(
+        means2d.numpy(), conics.numpy(), colors.numpy(), opac.numpy(), depths.numpy(), radii.numpy(), w, h,
+        *(t.numpy() for t in tangents))
+    ref = composite_dense(means2d, conics, colors, opac, depths, radii, w, h)
+    for ours, theirs in zip((rgb, dacc, alpha), ref):
+        np.testing.assert_allclose(ours, theirs.numpy(), atol=1e-12)
+
+    # reverse mode: the directional derivative along each tangent, for a few random output weightings
+    def f(m, c, col, z):
+        return composite_dense(m, c, col, opac, z, radii, w, h)
+
+    for q in range(P):
+        _, jvp_ref = torch.func.jvp(f, (means2d, conics, colors, depths), tuple(t[q] for t in tangents))
+        np.testing.assert_allclose(d_rgb[q], jvp_ref[0].numpy(), atol=1e-9)
+        np.testing.assert_allclose(d_dacc[q], jvp_ref[1].numpy(), atol=1e-9)
+        np.testing.assert_allclose(d_alpha[q], jvp_ref[2].numpy(), atol=1e-9)
+
+
+def test_tangents_match_finite_differences_and_early_stop():
+    means2d, conics, colors, opac, depths, radii, w, h = _scene(n=120, seed=3)
+    opac = torch.full_like(opac, 0.95)  # dense and opaque: the 1e-4 transmittance stop triggers
+    ref = composite_dense(means2d, conics, colors, opac, depths, radii, w, h)
+    assert float(ref[2].max()) > 0.999
+    g = torch.Generator().manual_seed(4)
+    dm = torch.randn(1, *means2d.shape, generator=g, dtype=torch.float64)
+    zeros = [torch.zeros(1, *x.shape, dtype=torch.float64) for x in (conics, colors, depths)]
+    (_, _, _), (d_rgb, _, _) = composite_jvp(means2d.numpy(), conics.numpy(), colors.numpy(), opac.numpy(),
+                                              depths.numpy(), radii.numpy(), w, h, dm.numpy(), *(z.numpy() for z in zeros))
+    e = 1e-6
+    plus = composite_dense(means2d + e * dm[0], conics, colors, opac, depths, radii, w, h)[0]
+    minus = composite_dense(means2d - e * dm[0], conics, colors, opac, depths, radii, w, h)[0]
+    fd = ((plus - minus) / (2 * e)).numpy()
+    # thresholds (1/255, 0.99, the stop) make a few pixels jump; everywhere else the two agree
+    close = np.abs(fd - d_rgb[0]) < 1e-5 * (1 + np.abs(fd))
+    assert close.mean() > 0.97
