@@ -38,8 +38,8 @@ class RegistrationConfig:
     refine: bool = True
     refine_widths: tuple = (64, 128, 256)
     refine_iters: int = 10
-    refine_views: int = 6
-    depth_weight: float = 1.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
+    refine_views: int = 10
+    depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
     min_confidence: float = 0.5
     backend: str = "auto"
     seed: int = 0
