@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -83,16 +84,17 @@ def cmd_transform(args) -> int:
     from .geometry.sim3 import Sim3
     from .io import load_model, save_model
 
-    if args.matrix and (args.scale is not None or args.rotvec or args.translate):
+    if args.matrix is not None and (args.scale is not None or args.rotvec is not None
+                                    or args.translate is not None):
         raise InputError(None, "give either --matrix or --scale/--rotvec/--translate, not both")
-    if args.matrix:
+    if args.matrix is not None:
         T = _load_sim3_json(args.matrix)
     else:
         scale = 1.0 if args.scale is None else args.scale
         if not (_finite(scale) and scale > 0):
             raise InputError(None, f"--scale must be a positive finite number, got {scale}")
-        rotvec = _floats(args.rotvec, 3, "--rotvec") if args.rotvec else [0.0, 0.0, 0.0]
-        t = _floats(args.translate, 3, "--translate") if args.translate else [0.0, 0.0, 0.0]
+        rotvec = _floats(args.rotvec, 3, "--rotvec") if args.rotvec is not None else [0.0, 0.0, 0.0]
+        t = _floats(args.translate, 3, "--translate") if args.translate is not None else [0.0, 0.0, 0.0]
         import math
 
         T = Sim3.from_params(math.log(scale), rotvec, t)
@@ -109,15 +111,22 @@ def cmd_render(args) -> int:
     from PIL import Image
 
     from .io import load_model, read_cameras
-    from .rendering import render
+    from .rendering import gsplat_backend, render
 
+    if args.width is not None and args.width <= 0:
+        raise InputError(None, f"--width must be a positive number of pixels, got {args.width}")
+    if not (_finite(args.near) and args.near > 0):
+        raise InputError(None, f"--near must be a positive finite distance, got {args.near}")
+    if args.backend == "gsplat" and not gsplat_backend.available():
+        raise InputError(None, "--backend gsplat needs a CUDA GPU and the gsplat package "
+                               "(pip install -e '.[cuda]')")
     cams = read_cameras(args.cameras)
     if not 0 <= args.index < len(cams):
         raise InputError(args.cameras, f"camera index {args.index} out of range (file has {len(cams)} cameras)")
     out = check_output(args.output, [args.model, args.cameras], args.overwrite)
     model = load_model(args.model)
     cam = cams[args.index]
-    if args.width:
+    if args.width is not None:
         cam = cam.resized(args.width)
     with torch.no_grad():
         r = render(model, cam, backend=args.backend, near=args.near)
@@ -137,8 +146,40 @@ def cmd_render(args) -> int:
 
 
 # --- parser ------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (exit 2); sub-command parsers inherit it."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+# Options whose value may start with '-' (a negative number or a list such as -0.3,1,2), which
+# argparse would otherwise take for an option: `--rotvec -0.3,1,2` -> `--rotvec=-0.3,1,2`.
+_NUMERIC_OPTIONS = {"--scale", "--rotvec", "--translate", "--near", "--width", "--index"}
+_NEGATIVE_VALUE = re.compile(r"-(\d|\.\d|inf|nan)", re.IGNORECASE)
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--":
+            return out + argv[i:]
+        if (a in _NUMERIC_OPTIONS and i + 1 < len(argv)
+                and _NEGATIVE_VALUE.match(argv[i + 1])):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="photoreg", description="Register and fuse 3D Gaussian Splatting models.")
+    from .rendering import BACKENDS
+
+    p = _Parser(prog="photoreg", description="Register and fuse 3D Gaussian Splatting models.")
     p.add_argument("--version", action="version", version=f"photoreg {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -165,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True, help="output image (.png)")
     s.add_argument("--depth", action="store_true", help="write a depth image instead of colour")
     s.add_argument("--width", type=int, help="render at this width (intrinsics scaled)")
-    s.add_argument("--backend", default="auto")
+    s.add_argument("--backend", default="auto", choices=BACKENDS)
     s.add_argument("--near", type=float, default=0.01)
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--json", action="store_true")
@@ -196,7 +237,8 @@ def _version() -> str:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(_join_negative_values(argv))
     if not getattr(args, "command", None):
         parser.print_help()
         return 2

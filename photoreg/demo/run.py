@@ -88,3 +88,26 @@ def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> di
                    "generation_s": out["generation_s"], "extent": float(d["meta"]["extent"])}
     write_json(outdir / "registration.json", doc)
     return doc
+
+
+def make_negative_pair(kind: str = "unrelated", seed: int = 0, n_gaussians: int = 40_000, width: int = 256):
+    """A pair that must NOT register: models of two different rooms ("unrelated"), or of two parts
+    of one room that share (almost) nothing ("disjoint"). B gets a random Sim(3) as in the demo."""
+    scene, meta = make_room(seed=seed, n_gaussians=n_gaussians)
+    h = round(width * 3 / 4)
+    if kind == "unrelated":
+        other, other_meta = make_room(seed=seed + 10_000, n_gaussians=n_gaussians)
+        cams_a, _, _ = make_trajectories(meta, 0.5, seed=seed, width=width, height=h, model=scene)
+        _, cams_b, _ = make_trajectories(other_meta, 0.5, seed=seed + 1, width=width, height=h, model=other)
+        model_a = make_partial_model(scene, cams_a, seed=2 * seed + 1)
+        model_b_world = make_partial_model(other, cams_b, seed=2 * seed + 2)
+    elif kind == "disjoint":
+        cams_a, cams_b, _ = make_trajectories(meta, 0.02, seed=seed, width=width, height=h, model=scene, arc_deg=60.0)
+        model_a = make_partial_model(scene, cams_a, seed=2 * seed + 1)
+        model_b_world = make_partial_model(scene, cams_b, seed=2 * seed + 2)
+    else:
+        raise ValueError(f"unknown negative pair kind {kind!r}")
+    s, R, t = random_sim3(seed, extent=float(meta["extent"]))
+    G = Sim3(torch.tensor(s, dtype=torch.float64), R, t)
+    return {"model_a": model_a, "model_b": G.apply_to_model(model_b_world), "cams_a": cams_a,
+            "cams_b": [G.apply_to_camera(c) for c in cams_b]}

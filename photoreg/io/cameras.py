@@ -33,7 +33,7 @@ import torch
 
 from ..camera import Camera
 from ..errors import InputError
-from .ply import atomic_write
+from .safe import atomic_write
 
 __all__ = [
     "read_cameras", "write_cameras_json", "read_inria_cameras", "read_transforms_json",

@@ -17,11 +17,9 @@ reported as :class:`photoreg.errors.InputError`.
 
 from __future__ import annotations
 
-import contextlib
 import io
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ import torch
 
 from ..errors import InputError
 from ..model import GaussianModel, num_sh_coeffs
+from .safe import atomic_write
 
 __all__ = ["read_ply", "write_ply", "read_ply_vertices", "atomic_write"]
 
@@ -443,49 +442,6 @@ def _normalise_quats(q: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
-def _current_umask() -> int:
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-@contextlib.contextmanager
-def atomic_write(path, mode: str = "wb"):
-    """Open a temporary file next to `path`; on success it replaces `path`, on error it vanishes.
-
-    OS errors (missing directory, permissions, full disk) become InputError(path, ...).
-    """
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
-    except FileNotFoundError:
-        raise InputError(path, f"cannot write: directory {str(directory)!r} does not "
-                               f"exist") from None
-    except OSError as e:
-        raise InputError(path, f"cannot write: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, mode) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_current_umask())
-        os.replace(tmp, path)
-    except BaseException as e:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(e, OSError) and not isinstance(e, InputError):
-            raise InputError(path, f"cannot write: {e.strerror or e}") from None
-        raise
-
-
 def _to_numpy32(t: torch.Tensor) -> np.ndarray:
     return t.detach().to(device="cpu", dtype=torch.float32).contiguous().numpy()
 

@@ -23,8 +23,12 @@ def _alphas(pix: torch.Tensor, means2d, conics, opacities) -> torch.Tensor:
     dx, dy = d[..., 0], d[..., 1]
     a, b, c = conics[:, 0], conics[:, 1], conics[:, 2]
     sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-    alpha = torch.clamp_max(opacities[None, :] * torch.exp(-sigma), ALPHA_MAX)
-    keep = (sigma >= 0) & (alpha >= ALPHA_MIN)
+    valid = sigma >= 0  # False for NaN too
+    # exp of the masked sigma: with an indefinite conic sigma can be << 0, exp(-sigma) overflows
+    # (float32 already at sigma < -88) and torch.where's backward would give 0 * inf = NaN
+    sigma_safe = torch.where(valid, sigma, torch.zeros_like(sigma))
+    alpha = torch.clamp_max(opacities[None, :] * torch.exp(-sigma_safe), ALPHA_MAX)
+    keep = valid & (alpha >= ALPHA_MIN)
     return torch.where(keep, alpha, torch.zeros_like(alpha))
 
 
@@ -54,13 +58,31 @@ def _background(background, dtype):
 
 
 def _tile_rects(means2d, radii, width, height, tile=TILE):
-    """Inclusive tile rectangle (tx0, tx1, ty0, ty1) each Gaussian's square footprint touches."""
+    """Half-open tile ranges [tx0, tx1) x [ty0, ty1) of the tiles each Gaussian takes part in.
+
+    The rule is numba_backend's: a Gaussian takes part in tile (tx, ty) iff its square footprint
+    [mean - radius, mean + radius]^2 overlaps the tile's open square
+    (tile tx, tile (tx+1)) x (tile ty, tile (ty+1)), i.e. mx - r < tile (tx+1) and mx + r > tile tx
+    (a footprint that only touches a tile's edge does not count; one wholly outside the image's
+    tiles takes part nowhere: tiles are not clamped into the image). Gaussians with radius <= 0 or a non-finite mean or radius take part nowhere.
+    Computed in float64 whatever the input dtype, as numba does, so both bin identically.
+    Empty ranges come back as tx1 == tx0 (and ty1 == ty0).
+    """
     tw, th = (width + tile - 1) // tile, (height + tile - 1) // tile
-    m, r = means2d.detach(), radii.detach()
-    tx0 = torch.clamp(torch.floor((m[:, 0] - r) / tile), 0, tw - 1).long()
-    tx1 = torch.clamp(torch.floor((m[:, 0] + r) / tile), 0, tw - 1).long()
-    ty0 = torch.clamp(torch.floor((m[:, 1] - r) / tile), 0, th - 1).long()
-    ty1 = torch.clamp(torch.floor((m[:, 1] + r) / tile), 0, th - 1).long()
+    m, r = means2d.detach().to(torch.float64), radii.detach().to(torch.float64)
+    ok = (r > 0) & torch.isfinite(r) & torch.isfinite(m).all(dim=1)
+    mx = torch.where(ok, m[:, 0], torch.zeros_like(r))
+    my = torch.where(ok, m[:, 1], torch.zeros_like(r))
+    rr = torch.where(ok, r, torch.zeros_like(r))
+
+    def clamp(v, hi):  # clamp as floats first: no overflow converting huge values to int64
+        return torch.clamp(v, 0.0, float(hi)).long()
+
+    tx0, tx1 = clamp(torch.floor((mx - rr) / tile), tw), clamp(torch.ceil((mx + rr) / tile), tw)
+    ty0, ty1 = clamp(torch.floor((my - rr) / tile), th), clamp(torch.ceil((my + rr) / tile), th)
+    empty = ~ok | (tx1 <= tx0) | (ty1 <= ty0)
+    tx1 = torch.where(empty, tx0, tx1)
+    ty1 = torch.where(empty, ty0, ty1)
     return tx0, tx1, ty0, ty1
 
 
@@ -75,7 +97,7 @@ def composite_dense(means2d, conics, colors, opacities, depths, radii, width, he
     alpha = _alphas(pix, means2d[order], conics[order], opacities[order])
     tx0, tx1, ty0, ty1 = _tile_rects(means2d[order], radii[order], width, height)
     ptx, pty = (pix[:, 0].floor().long() // TILE)[:, None], (pix[:, 1].floor().long() // TILE)[:, None]
-    in_tile = (ptx >= tx0[None]) & (ptx <= tx1[None]) & (pty >= ty0[None]) & (pty <= ty1[None])
+    in_tile = (ptx >= tx0[None]) & (ptx < tx1[None]) & (pty >= ty0[None]) & (pty < ty1[None])
     alpha = torch.where(in_tile, alpha, torch.zeros_like(alpha))
     ones = torch.ones(pix.shape[0], dtype=dtype)
     w, _, T = _blend(alpha, ones, ones)
@@ -86,7 +108,8 @@ def composite_dense(means2d, conics, colors, opacities, depths, radii, width, he
 
 
 def bin_gaussians(means2d, radii, width, height, tile=TILE, depths=None):
-    """Tile binning: for each tile, the Gaussians whose square footprint touches it, sorted by depth.
+    """Tile binning: for each tile, the Gaussians that take part in it (see `_tile_rects`; the same
+    rule as numba_backend), sorted by depth.
 
     Returns (gaussian_ids (I,), tile_offsets (n_tiles + 1,)) so tile k owns ids[offsets[k]:offsets[k+1]].
     """
@@ -96,7 +119,7 @@ def bin_gaussians(means2d, radii, width, height, tile=TILE, depths=None):
         if depths is not None:
             live = live[torch.argsort(depths[live].detach(), stable=True)]
         tx0, tx1, ty0, ty1 = _tile_rects(means2d[live], radii[live], width, height, tile)
-        nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
+        nx, ny = tx1 - tx0, ty1 - ty0
         counts = nx * ny
         owner = torch.repeat_interleave(torch.arange(live.shape[0]), counts)
         start = torch.cumsum(counts, 0) - counts

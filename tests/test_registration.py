@@ -1,0 +1,131 @@
+"""End-to-end registration against known transforms (the demo's ground truth), through the Python API
+and the CLI; negative pairs must fail."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from photoreg.cli import main
+from photoreg.demo.run import make_demo_pair, make_negative_pair, run_demo
+from photoreg.eval.metrics import transform_errors
+from photoreg.geometry.sim3 import Sim3
+from photoreg.io import load_model, save_model, write_cameras_json
+from photoreg.registration.fuse import fuse
+
+
+@pytest.fixture(scope="module")
+def demo_run():
+    return run_demo(overlap=0.5, seed=0, evaluate_psnr=False)
+
+
+def test_demo_registration_meets_accuracy(demo_run):
+    r, e = demo_run["result"], demo_run["errors"]
+    assert r.success and r.confidence >= 0.5
+    f, c = e["final"], e["coarse"]
+    assert f["rotation_deg"] < 0.2
+    assert f["translation_frac"] < 0.005
+    assert f["scale_rel"] < 0.005
+    # refinement improves on the coarse estimate over the whole model
+    assert f["rms_point_frac"] < c["rms_point_frac"]
+    # result object: Open3D-style fields agree with the transform
+    M = r.transformation
+    assert M.shape == (4, 4)
+    np.testing.assert_allclose(M[:3, :3], float(r.transform.scale) * r.transform.R.numpy(), atol=1e-12)
+    assert 0 < r.fitness <= 1 and r.inlier_rmse > 0
+    assert set(r.timings) >= {"views", "retrieval", "coarse", "scale", "refine", "total"}
+
+
+def test_fused_model_is_both_models_in_a_frame(demo_run):
+    d, r = demo_run["data"], demo_run["result"]
+    fused = r.fuse(d["model_a"], d["model_b"])
+    assert len(fused) == len(d["model_a"]) + len(d["model_b"])
+    torch.testing.assert_close(fused.means[: len(d["model_a"])], d["model_a"].means)
+    placed = fused.means[len(d["model_a"]):].double()
+    truth = d["truth"].apply(d["model_b"].means.double())
+    extent = float(d["meta"]["extent"])
+    assert float((placed - truth).norm(dim=1).median()) < 0.005 * extent
+
+
+def test_resolve_fusion_keeps_one_model_per_voxel(demo_run):
+    from photoreg.geometry.transform import transform_model
+    from photoreg.registration.fuse import _resolve_overlap
+
+    d, r = demo_run["data"], demo_run["result"]
+    voxel = 0.2
+    resolved = fuse([d["model_a"], d["model_b"]], [Sim3.identity(), r.transform], mode="resolve", voxel=voxel)
+    assert len(d["model_a"]) // 2 < len(resolved) < len(d["model_a"]) + len(d["model_b"])
+    parts = _resolve_overlap([d["model_a"], transform_model(d["model_b"], r.transform)], voxel)
+    assert sum(len(p) for p in parts) == len(resolved)
+    owners = {}
+    for i, p in enumerate(parts):
+        for key in map(tuple, np.floor(p.means.double().numpy() / voxel).astype(np.int64)):
+            owners.setdefault(key, set()).add(i)
+    assert all(len(v) == 1 for v in owners.values())  # no voxel keeps Gaussians of both models
+    assert sum(len(v) for v in owners.values()) > 0 and len({i for v in owners.values() for i in v}) == 2
+
+
+@pytest.mark.parametrize("kind", ["unrelated", "disjoint"])
+def test_negative_pairs_fail(kind):
+    from photoreg.registration.pipeline import register
+
+    d = make_negative_pair(kind, seed=4)
+    r = register(d["model_a"], d["model_b"], d["cams_a"], d["cams_b"])
+    assert not r.success
+    assert r.confidence < 0.5
+
+
+def _write_pair(tmp_path, d):
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    save_model(d["model_a"], a)
+    save_model(d["model_b"], b)
+    return a, b
+
+
+def test_cli_register_without_cameras(tmp_path, capsys):
+    d = make_demo_pair(overlap=0.6, seed=1)
+    a, b = _write_pair(tmp_path, d)
+    out = tmp_path / "out"
+    code = main(["register", str(a), str(b), "-o", str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    doc = json.loads((out / "registration.json").read_text())
+    assert doc["models"][0]["file"] == "a.ply" and doc["models"][1]["file"] == "b.ply"
+    np.testing.assert_allclose(doc["models"][0]["matrix"], np.eye(4))
+    T = Sim3.from_matrix(doc["models"][1]["matrix"])
+    err = transform_errors(T, d["truth"], d["model_b"].means, float(d["meta"]["extent"]))
+    assert err["rotation_deg"] < 1.0 and err["scale_rel"] < 0.02 and err["translation_frac"] < 0.01
+    assert (out / "fused.ply").exists()
+    assert len(load_model(out / "fused.ply")) == len(d["model_a"]) + len(d["model_b"])
+    # a second run refuses to overwrite
+    assert main(["register", str(a), str(b), "-o", str(out), "--quiet"]) == 2
+
+
+def test_cli_register_unrelated_exits_3(tmp_path, capsys):
+    d = make_negative_pair("unrelated", seed=5)
+    a, b = _write_pair(tmp_path, d)
+    ca, cb = tmp_path / "ca.json", tmp_path / "cb.json"
+    write_cameras_json(d["cams_a"], ca)
+    write_cameras_json(d["cams_b"], cb)
+    out = tmp_path / "out"
+    code = main(["register", str(a), str(b), "--cameras-a", str(ca), "--cameras-b", str(cb), "-o", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "registration failed" in err and len(err.strip().splitlines()) == 1
+    assert not (out / "fused.ply").exists()
+    doc = json.loads((out / "registration.json").read_text())
+    assert doc["success"] is False and doc["models"][1]["matrix"] is None
+
+
+def test_cli_demo_writes_outputs(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code = main(["demo", "-o", str(out), "--seed", "2", "--overlap", "0.5", "--quiet", "--gaussians", "30000"])
+    assert code == 0, capsys.readouterr().err
+    doc = json.loads((out / "registration.json").read_text())
+    errors = doc["demo"]["errors"]
+    assert errors["final"]["rotation_deg"] < 0.3
+    assert errors["psnr_fused"] > errors["psnr_fused_with_true_transform"] - 0.5
+    for name in ("fused.ply", "model_a.ply", "model_b.ply", "cameras_a.json", "cameras_b.json"):
+        assert (out / name).exists()
+    assert not [p for p in os.listdir(out) if p.endswith(".part")]
