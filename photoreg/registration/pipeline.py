@@ -19,6 +19,7 @@ from ..errors import InputError
 from ..geometry.rotation import rotation_angle
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
+from ..progress import progress_bar
 from .fuse import fuse
 from .refine import refine
 from .scale import depth_ratio_rescale
@@ -153,8 +154,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     cams_a = _cameras_for(model_a, cameras_a, config, "A")
     cams_b = _cameras_for(model_b, cameras_b, config, "B")
     _log(config, f"rendering {len(cams_a)} + {len(cams_b)} views at {config.match_width} px")
-    views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a)
-    views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b)
+    with progress_bar(len(cams_a) + len(cams_b), "rendering views", config.progress) as bar:
+        views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a, bar=bar)
+        views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b, bar=bar)
     timings["views"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -200,9 +202,18 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     t0 = time.perf_counter()
     if config.refine:
         _log(config, f"photometric refinement at {len(ref_cams)} viewpoints, widths {list(config.refine_widths)}")
-        ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
-                     max_iters=config.refine_iters, backend=config.backend, near=near_a,
-                     depth_weight=config.depth_weight)
+        with progress_bar(len(config.refine_widths) * config.refine_iters, "refining", config.progress) as bar:
+            def report(width, it, loss):
+                bar.set_postfix_str(f"{width}px loss {loss:.5f}")
+                bar.update(1)
+
+            ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
+                         max_iters=config.refine_iters, backend=config.backend, near=near_a,
+                         depth_weight=config.depth_weight, progress=report)
+        levels = {}
+        for width, _, loss in ref.history:
+            levels.setdefault(width, []).append(loss)
+        _log(config, "refinement loss " + ", ".join(f"{w}px {v[0]:.5f} -> {v[-1]:.5f}" for w, v in levels.items()))
         T_final = ref.transform
         stages["refine"] = {"transform": _sim3_summary(T_final), "loss_initial": ref.loss_initial,
                             "loss_final": ref.loss_final, "iterations": ref.iterations,

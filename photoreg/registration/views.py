@@ -78,7 +78,7 @@ def auto_cameras(model, n: int = 24, width: int = 256, height: int = 192, fov_de
     return cams
 
 
-def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01) -> list[View]:
+def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01, bar=None) -> list[View]:
     import torch
 
     from ..rendering import render
@@ -86,6 +86,8 @@ def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01) -
     views = []
     with torch.no_grad():
         for i, cam in enumerate(cameras):
+            if bar is not None:
+                bar.update(1)
             r = render(model, cam, backend=backend, near=near)
             views.append(View(cam, r.rgb.clamp(0, 1).numpy().astype(np.float32), r.depth.numpy().astype(np.float32),
                               r.alpha.numpy().astype(np.float32), i))
