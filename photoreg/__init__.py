@@ -2,8 +2,8 @@
 
     import photoreg
     a, b = photoreg.load_model("a.ply"), photoreg.load_model("b.ply")
-    result = photoreg.registration(a, b)
-    photoreg.save_model(result.fused, "fused.ply")
+    result = photoreg.register(a, b)          # B -> A; result.transform, result.confidence, ...
+    photoreg.save_model(result.fuse(a, b), "fused.ply")
 """
 
 __version__ = "0.1.0"
@@ -21,12 +21,11 @@ from .geometry.sim3 import Sim3, umeyama
 from .geometry.transform import transform_model
 from .model import GaussianModel
 from .rendering import RenderOutput, render
+from .io import load_model, read_cameras, save_model, write_cameras_json
+from .registration.pipeline import RegistrationConfig, RegistrationResult, register
 
-try:  # the I/O and registration modules are optional at import time while they are built
-    from .io import load_model, read_cameras, save_model, write_cameras_json
-except ImportError:  # pragma: no cover
-    pass
-try:
-    from .registration.pipeline import RegistrationConfig, RegistrationResult, register
-except ImportError:  # pragma: no cover
-    pass
+__all__ = [
+    "Camera", "GaussianModel", "InputError", "PhotoregError", "RegistrationConfig", "RegistrationFailed",
+    "RegistrationResult", "RenderOutput", "Sim3", "load_model", "read_cameras", "register", "render",
+    "save_model", "transform_model", "umeyama", "write_cameras_json",
+]
