@@ -34,6 +34,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--overlaps", default="0.3,0.5")
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--ablation-seeds", type=int, default=5, help="seeds for the variants other than 'full'")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "demo_accuracy"))
     args = ap.parse_args()
     overlaps = [float(x) for x in args.overlaps.split(",")]
@@ -41,7 +42,7 @@ def main():
     runs = []
     for variant in variants:
         for overlap in overlaps:
-            for seed in range(args.seeds):
+            for seed in range(args.seeds if variant == "full" else min(args.seeds, args.ablation_seeds)):
                 cfg = RegistrationConfig(**VARIANTS[variant])
                 t0 = time.perf_counter()
                 out = run_demo(overlap, seed, config=cfg)

@@ -1,4 +1,5 @@
-"""EWA projection of 3D Gaussians to screen-space 2D Gaussians (differentiable, pure torch)."""
+"""EWA projection of 3D Gaussians to screen-space 2D Gaussians (differentiable, pure torch; numba fast
+paths when no derivative is needed)."""
 
 from __future__ import annotations
 
@@ -55,9 +56,9 @@ def project_covariances(means, cov_world, sh, R, t, intrinsics, *, near: float =
     intrinsics = (fx, fy, cx, cy, width, height). Returns means2d, conics, colors, depths, radii.
 
     When nothing needs a derivative (no autograd graph, no forward-mode or functorch tangents) and
-    the inputs are float64 CPU tensors, one fused numba kernel computes the same expressions in the
-    same order (see `_project_kernel`): photometric refinement calls this ~15 times per view and
-    iteration, where the chain of torch ops below costs ~10x more."""
+    the inputs are float32/float64 CPU tensors, one numba kernel computes the same expressions in
+    the same order (see the fast-path notes below): photometric refinement calls this ~15 times per
+    view and iteration, where the chain of torch ops below costs 5-20x more."""
     if _fast_path_ok(means, cov_world, sh, R, t):
         return _project_covariances_numba(means, cov_world, sh, R, t, intrinsics, near)
     return _project_covariances_torch(means, cov_world, sh, R, t, intrinsics, near=near)
@@ -104,7 +105,15 @@ def _project_covariances_torch(means, cov_world, sh, R, t, intrinsics, *, near: 
 
 
 # --------------------------------------------------------------------------------------------
-# fused numba fast path of project_covariances (no derivatives needed, float64 CPU tensors)
+# numba fast paths (nothing needs a derivative; float32 or float64 CPU tensors)
+#
+# The kernels evaluate the torch path's expressions one Gaussian at a time, in the same order and
+# in the input dtype (every constant is passed in that dtype: a float32 input is computed in
+# float32 arithmetic, as torch does). The small matrix products follow what torch 2.13 (MKL) does
+# on CPU, measured: `means @ R.T`, the covariance einsum and the vector norms are sequential
+# fused multiply-adds (_fma), the batched M @ M^T and the SH einsum sequential plain products and
+# sums; exp() and sigmoid() stay in torch. The outputs are then bitwise those of the torch path
+# (tests/test_render.py checks this); a BLAS that sums in another order would differ in the last bit.
 # --------------------------------------------------------------------------------------------
 
 try:
@@ -114,6 +123,10 @@ except ImportError:  # pragma: no cover - numba is a dependency, but the torch p
     _numba = None
 
 FAST_PATH_MIN = 256  # below this many Gaussians the torch ops' fixed costs are small anyway
+# Below this many Gaussians the kernels run on one thread (~50 ns per Gaussian): waking a second
+# thread costs more than it saves, and on a busy machine each parallel region can wait a whole
+# scheduler tick (4 ms) for its second thread.
+PARALLEL_MIN = 400_000
 
 
 def _fast_path_ok(*tensors) -> bool:
@@ -122,155 +135,293 @@ def _fast_path_ok(*tensors) -> bool:
     if torch.autograd.forward_ad._current_level >= 0:  # inside a forward-mode AD level
         return False
     grad = torch.is_grad_enabled()
+    dtype = tensors[0].dtype
+    if dtype not in (torch.float32, torch.float64):
+        return False
     for x in tensors:
-        if type(x) is not torch.Tensor or x.dtype != torch.float64 or x.device.type != "cpu":
+        if type(x) is not torch.Tensor or x.dtype != dtype or x.device.type != "cpu":
             return False
         if (grad and x.requires_grad) or torch._C._functorch.is_functorch_wrapped_tensor(x):
             return False
     return True
 
 
+# indices into the constants array (one array in the input dtype, so float32 stays float32)
+(_K_ZERO, _K_HALF, _K_ONE, _K_TWO, _K_THREE, _K_FOUR, _K_TENTH, _K_TINY, _K_EPS2D, _K_FX, _K_FY, _K_CX,
+ _K_CY, _K_W, _K_H, _K_NEAR, _K_XLO, _K_XHI, _K_YLO, _K_YHI, _K_MW, _K_MH, _K_WMW, _K_HMH, _K_ZEPS,
+ _K_C0, _K_C1, _K_NC1) = range(28)
+_K_C2 = 28  # 5 entries
+_K_C3 = 33  # 7 entries
+_K_LEN = 40
+
+
+def _constants(intrinsics, near, dtype, margin=0.15):
+    from ..geometry.sh import C0, C1, C2, C3
+
+    fx, fy, cx, cy, width, height = (float(v) for v in intrinsics)
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    mw, mh = margin * width, margin * height
+    k = [0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 0.1, 1e-12, EPS2D, fx, fy, cx, cy, width, height, float(near),
+         -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x,
+         -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y,
+         -mw, -mh, width + mw, height + mh, 1e-12, C0, C1, -C1, *C2, *C3]
+    assert len(k) == _K_LEN
+    return _np.array(k, dtype=dtype)
+
+
 if _numba is not None:
-    from ..geometry.sh import C0 as _C0, C1 as _C1, C2 as _C2, C3 as _C3
+    from numba.extending import intrinsic as _intrinsic
 
-    _C2_0, _C2_1, _C2_2, _C2_3, _C2_4 = _C2
-    _C3_0, _C3_1, _C3_2, _C3_3, _C3_4, _C3_5, _C3_6 = _C3
+    _njit = _numba.njit
 
-    @_numba.njit(parallel=True, cache=True)
-    def _project_kernel(means, cov, sh, R, t, center, fx, fy, cx, cy, width, height, near,
-                        lim_x_lo, lim_x_hi, lim_y_lo, lim_y_hi, eps2d,
-                        means2d, conics, colors, depths, radii):
-        """project_covariances, one Gaussian per iteration, the torch path's expressions in order."""
-        n = means.shape[0]
+    @_intrinsic
+    def _fma(typingctx, a, b, c):
+        """a * b + c rounded once (llvm.fma), as MKL's small matrix products compute."""
+        sig = a(a, a, a)
+
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+
+        return sig, codegen
+
+    @_njit(cache=True, inline="always")
+    def _dot3(a0, a1, a2, b0, b1, b2):
+        return _fma(a2, b2, _fma(a1, b1, a0 * b0))
+
+    @_njit(cache=True, inline="always")
+    def _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, R, t, center, k, sh, gs, g,
+                     means2d, conics, colors, depths, radii):
+        """Project Gaussian (mean m, world covariance s) into row g of the outputs; sh row gs."""
+        x = _dot3(m0, m1, m2, R[0, 0], R[0, 1], R[0, 2]) + t[0]
+        y = _dot3(m0, m1, m2, R[1, 0], R[1, 1], R[1, 2]) + t[1]
+        z = _dot3(m0, m1, m2, R[2, 0], R[2, 1], R[2, 2]) + t[2]
+        if z < k[_K_NEAR]:  # clamp_min (NaN stays NaN)
+            z = k[_K_NEAR]
+        # R Sigma R^T: first U = R Sigma, then U R^T (einsum's left-to-right contraction)
+        u00 = _dot3(R[0, 0], R[0, 1], R[0, 2], s00, s10, s20)
+        u01 = _dot3(R[0, 0], R[0, 1], R[0, 2], s01, s11, s21)
+        u02 = _dot3(R[0, 0], R[0, 1], R[0, 2], s02, s12, s22)
+        u10 = _dot3(R[1, 0], R[1, 1], R[1, 2], s00, s10, s20)
+        u11 = _dot3(R[1, 0], R[1, 1], R[1, 2], s01, s11, s21)
+        u12 = _dot3(R[1, 0], R[1, 1], R[1, 2], s02, s12, s22)
+        u20 = _dot3(R[2, 0], R[2, 1], R[2, 2], s00, s10, s20)
+        u21 = _dot3(R[2, 0], R[2, 1], R[2, 2], s01, s11, s21)
+        u22 = _dot3(R[2, 0], R[2, 1], R[2, 2], s02, s12, s22)
+        c00 = _dot3(u00, u01, u02, R[0, 0], R[0, 1], R[0, 2])
+        c01 = _dot3(u00, u01, u02, R[1, 0], R[1, 1], R[1, 2])
+        c02 = _dot3(u00, u01, u02, R[2, 0], R[2, 1], R[2, 2])
+        c11 = _dot3(u10, u11, u12, R[1, 0], R[1, 1], R[1, 2])
+        c12 = _dot3(u10, u11, u12, R[2, 0], R[2, 1], R[2, 2])
+        c22 = _dot3(u20, u21, u22, R[2, 0], R[2, 1], R[2, 2])
+        vx = x / z
+        if vx < k[_K_XLO]:
+            vx = k[_K_XLO]
+        elif vx > k[_K_XHI]:
+            vx = k[_K_XHI]
+        vy = y / z
+        if vy < k[_K_YLO]:
+            vy = k[_K_YLO]
+        elif vy > k[_K_YHI]:
+            vy = k[_K_YHI]
+        tx = z * vx
+        ty = z * vy
+        fx = k[_K_FX]
+        fy = k[_K_FY]
+        two = k[_K_TWO]
+        zz2 = z * z
+        j00 = fx / z
+        j02 = -fx * tx / zz2
+        j11 = fy / z
+        j12 = -fy * ty / zz2
+        a = j00 * j00 * c00 + two * j00 * j02 * c02 + j02 * j02 * c22 + k[_K_EPS2D]
+        b = j00 * j11 * c01 + j00 * j12 * c02 + j02 * j11 * c12 + j02 * j12 * c22
+        c = j11 * j11 * c11 + two * j11 * j12 * c12 + j12 * j12 * c22 + k[_K_EPS2D]
+        det = a * c - b * b
+        ok = det > k[_K_ZERO]
+        det_safe = det if ok else k[_K_ONE]
+        conics[g, 0] = c / det_safe
+        conics[g, 1] = -b / det_safe
+        conics[g, 2] = a / det_safe
+        mid = k[_K_HALF] * (a + c)
+        disc = mid * mid - det
+        if disc < k[_K_TENTH]:  # clamp(min=0.1) (NaN stays NaN)
+            disc = k[_K_TENTH]
+        lam = mid + math.sqrt(disc)
+        r = _np.ceil(k[_K_THREE] * math.sqrt(lam)) if ok else k[_K_ZERO]
+        u = fx * x / z + k[_K_CX]
+        v = fy * y / z + k[_K_CY]
+        if not ((u + r > k[_K_ZERO]) and (u - r < k[_K_W]) and (v + r > k[_K_ZERO]) and (v - r < k[_K_H])):
+            r = k[_K_ZERO]
+        means2d[g, 0] = u
+        means2d[g, 1] = v
+        depths[g] = z
+        radii[g] = r
+        # view direction and spherical-harmonic colour (3DGS basis, see geometry/sh.py)
+        d0 = m0 - center[0]
+        d1 = m1 - center[1]
+        d2 = m2 - center[2]
+        nrm = math.sqrt(_dot3(d0, d1, d2, d0, d1, d2))
+        if nrm < k[_K_TINY]:
+            nrm = k[_K_TINY]
+        d0 = d0 / nrm
+        d1 = d1 / nrm
+        d2 = d2 / nrm
         K = sh.shape[1]
-        for g in _numba.prange(n):
+        for ch in range(3):
+            acc = k[_K_C0] * sh[gs, 0, ch]
+            if K > 1:
+                acc += k[_K_NC1] * d1 * sh[gs, 1, ch]
+                acc += k[_K_C1] * d2 * sh[gs, 2, ch]
+                acc += k[_K_NC1] * d0 * sh[gs, 3, ch]
+            if K > 4:
+                xx = d0 * d0
+                yy = d1 * d1
+                zz = d2 * d2
+                acc += k[_K_C2] * d0 * d1 * sh[gs, 4, ch]
+                acc += k[_K_C2 + 1] * d1 * d2 * sh[gs, 5, ch]
+                acc += k[_K_C2 + 2] * (two * zz - xx - yy) * sh[gs, 6, ch]
+                acc += k[_K_C2 + 3] * d0 * d2 * sh[gs, 7, ch]
+                acc += k[_K_C2 + 4] * (xx - yy) * sh[gs, 8, ch]
+                if K > 9:
+                    three = k[_K_THREE]
+                    four = k[_K_FOUR]
+                    acc += k[_K_C3] * d1 * (three * xx - yy) * sh[gs, 9, ch]
+                    acc += k[_K_C3 + 1] * d0 * d1 * d2 * sh[gs, 10, ch]
+                    acc += k[_K_C3 + 2] * d1 * (four * zz - xx - yy) * sh[gs, 11, ch]
+                    acc += k[_K_C3 + 3] * d2 * (two * zz - three * xx - three * yy) * sh[gs, 12, ch]
+                    acc += k[_K_C3 + 4] * d0 * (four * zz - xx - yy) * sh[gs, 13, ch]
+                    acc += k[_K_C3 + 5] * d2 * (xx - yy) * sh[gs, 14, ch]
+                    acc += k[_K_C3 + 6] * d0 * (xx - three * yy) * sh[gs, 15, ch]
+            col = acc + k[_K_HALF]
+            colors[g, ch] = col if not (col < k[_K_ZERO]) else k[_K_ZERO]  # clamp_min(0), NaN stays
+
+    @_njit(parallel=True, cache=True)
+    def _project_cov_kernel(means, cov, sh, R, t, center, k, means2d, conics, colors, depths, radii):
+        """project_covariances for Gaussians with given world covariances."""
+        for g in _numba.prange(means.shape[0]):
+            _project_one(means[g, 0], means[g, 1], means[g, 2], cov[g, 0, 0], cov[g, 0, 1], cov[g, 0, 2],
+                         cov[g, 1, 0], cov[g, 1, 1], cov[g, 1, 2], cov[g, 2, 0], cov[g, 2, 1], cov[g, 2, 2],
+                         R, t, center, k, sh, g, g, means2d, conics, colors, depths, radii)
+
+    @_njit(parallel=True, cache=True)
+    def _cull_kernel(means, R, t, k, keep):
+        """frustum_cull's test per Gaussian (keep[g] = 1 or 0)."""
+        for g in _numba.prange(means.shape[0]):
             m0 = means[g, 0]
             m1 = means[g, 1]
             m2 = means[g, 2]
-            x = m0 * R[0, 0] + m1 * R[0, 1] + m2 * R[0, 2] + t[0]
-            y = m0 * R[1, 0] + m1 * R[1, 1] + m2 * R[1, 2] + t[1]
-            z = m0 * R[2, 0] + m1 * R[2, 1] + m2 * R[2, 2] + t[2]
-            if z < near:  # clamp_min (NaN stays NaN)
-                z = near
-            # R Sigma R^T: first U = R Sigma, then U R^T (einsum's left-to-right contraction)
-            u00 = R[0, 0] * cov[g, 0, 0] + R[0, 1] * cov[g, 1, 0] + R[0, 2] * cov[g, 2, 0]
-            u01 = R[0, 0] * cov[g, 0, 1] + R[0, 1] * cov[g, 1, 1] + R[0, 2] * cov[g, 2, 1]
-            u02 = R[0, 0] * cov[g, 0, 2] + R[0, 1] * cov[g, 1, 2] + R[0, 2] * cov[g, 2, 2]
-            u10 = R[1, 0] * cov[g, 0, 0] + R[1, 1] * cov[g, 1, 0] + R[1, 2] * cov[g, 2, 0]
-            u11 = R[1, 0] * cov[g, 0, 1] + R[1, 1] * cov[g, 1, 1] + R[1, 2] * cov[g, 2, 1]
-            u12 = R[1, 0] * cov[g, 0, 2] + R[1, 1] * cov[g, 1, 2] + R[1, 2] * cov[g, 2, 2]
-            u20 = R[2, 0] * cov[g, 0, 0] + R[2, 1] * cov[g, 1, 0] + R[2, 2] * cov[g, 2, 0]
-            u21 = R[2, 0] * cov[g, 0, 1] + R[2, 1] * cov[g, 1, 1] + R[2, 2] * cov[g, 2, 1]
-            u22 = R[2, 0] * cov[g, 0, 2] + R[2, 1] * cov[g, 1, 2] + R[2, 2] * cov[g, 2, 2]
-            c00 = u00 * R[0, 0] + u01 * R[0, 1] + u02 * R[0, 2]
-            c01 = u00 * R[1, 0] + u01 * R[1, 1] + u02 * R[1, 2]
-            c02 = u00 * R[2, 0] + u01 * R[2, 1] + u02 * R[2, 2]
-            c11 = u10 * R[1, 0] + u11 * R[1, 1] + u12 * R[1, 2]
-            c12 = u10 * R[2, 0] + u11 * R[2, 1] + u12 * R[2, 2]
-            c22 = u20 * R[2, 0] + u21 * R[2, 1] + u22 * R[2, 2]
-            vx = x / z
-            if vx < lim_x_lo:
-                vx = lim_x_lo
-            elif vx > lim_x_hi:
-                vx = lim_x_hi
-            vy = y / z
-            if vy < lim_y_lo:
-                vy = lim_y_lo
-            elif vy > lim_y_hi:
-                vy = lim_y_hi
-            tx = z * vx
-            ty = z * vy
-            zz2 = z * z
-            j00 = fx / z
-            j02 = -fx * tx / zz2
-            j11 = fy / z
-            j12 = -fy * ty / zz2
-            a = j00 * j00 * c00 + 2.0 * j00 * j02 * c02 + j02 * j02 * c22 + eps2d
-            b = j00 * j11 * c01 + j00 * j12 * c02 + j02 * j11 * c12 + j02 * j12 * c22
-            c = j11 * j11 * c11 + 2.0 * j11 * j12 * c12 + j12 * j12 * c22 + eps2d
-            det = a * c - b * b
-            ok = det > 0.0
-            det_safe = det if ok else 1.0
-            conics[g, 0] = c / det_safe
-            conics[g, 1] = -b / det_safe
-            conics[g, 2] = a / det_safe
-            mid = 0.5 * (a + c)
-            disc = mid * mid - det
-            if disc < 0.1:  # clamp(min=0.1) (NaN stays NaN)
-                disc = 0.1
-            lam = mid + math.sqrt(disc)
-            r = _np.ceil(3.0 * math.sqrt(lam)) if ok else 0.0
-            u = fx * x / z + cx
-            v = fy * y / z + cy
-            if not ((u + r > 0.0) and (u - r < width) and (v + r > 0.0) and (v - r < height)):
-                r = 0.0
-            means2d[g, 0] = u
-            means2d[g, 1] = v
-            depths[g] = z
-            radii[g] = r
-            # view direction and spherical-harmonic colour
-            d0 = m0 - center[0]
-            d1 = m1 - center[1]
-            d2 = m2 - center[2]
-            nrm = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if nrm < 1e-12:
-                nrm = 1e-12
-            d0 = d0 / nrm
-            d1 = d1 / nrm
-            d2 = d2 / nrm
-            for ch in range(3):
-                acc = _C0 * sh[g, 0, ch]
-                if K > 1:
-                    acc += -_C1 * d1 * sh[g, 1, ch]
-                    acc += _C1 * d2 * sh[g, 2, ch]
-                    acc += -_C1 * d0 * sh[g, 3, ch]
-                if K > 4:
-                    xx = d0 * d0
-                    yy = d1 * d1
-                    zz = d2 * d2
-                    acc += _C2_0 * d0 * d1 * sh[g, 4, ch]
-                    acc += _C2_1 * d1 * d2 * sh[g, 5, ch]
-                    acc += _C2_2 * (2.0 * zz - xx - yy) * sh[g, 6, ch]
-                    acc += _C2_3 * d0 * d2 * sh[g, 7, ch]
-                    acc += _C2_4 * (xx - yy) * sh[g, 8, ch]
-                    if K > 9:
-                        acc += _C3_0 * d1 * (3.0 * xx - yy) * sh[g, 9, ch]
-                        acc += _C3_1 * d0 * d1 * d2 * sh[g, 10, ch]
-                        acc += _C3_2 * d1 * (4.0 * zz - xx - yy) * sh[g, 11, ch]
-                        acc += _C3_3 * d2 * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[g, 12, ch]
-                        acc += _C3_4 * d0 * (4.0 * zz - xx - yy) * sh[g, 13, ch]
-                        acc += _C3_5 * d2 * (xx - yy) * sh[g, 14, ch]
-                        acc += _C3_6 * d0 * (xx - 3.0 * yy) * sh[g, 15, ch]
-                col = acc + 0.5
-                colors[g, ch] = col if not (col < 0.0) else 0.0  # clamp_min(0) (NaN stays NaN)
+            x = _dot3(m0, m1, m2, R[0, 0], R[0, 1], R[0, 2]) + t[0]
+            y = _dot3(m0, m1, m2, R[1, 0], R[1, 1], R[1, 2]) + t[1]
+            z = _dot3(m0, m1, m2, R[2, 0], R[2, 1], R[2, 2]) + t[2]
+            zs = z if not (z < k[_K_ZEPS]) else k[_K_ZEPS]
+            u = k[_K_FX] * x / zs + k[_K_CX]
+            v = k[_K_FY] * y / zs + k[_K_CY]
+            keep[g] = (z > k[_K_NEAR]) and (u > k[_K_MW]) and (u < k[_K_WMW]) and (v > k[_K_MH]) and (v < k[_K_HMH])
+
+    @_njit(parallel=True, cache=True)
+    def _project_full_kernel(means, quats, scales, sh, index, R, t, center, k,
+                             means2d, conics, colors, depths, radii):
+        """covariances() of the Gaussians `index` and their projection (row g <- Gaussian index[g]);
+        scales[g] = exp(log_scales[index[g]]) (torch's exp)."""
+        one = k[_K_ONE]
+        two = k[_K_TWO]
+        for g in _numba.prange(index.shape[0]):
+            i = index[g]
+            qw = quats[i, 0]
+            qx = quats[i, 1]
+            qy = quats[i, 2]
+            qz = quats[i, 3]
+            qn = math.sqrt(_fma(qz, qz, _fma(qy, qy, _fma(qx, qx, qw * qw))))
+            w = qw / qn
+            x = qx / qn
+            y = qy / qn
+            z = qz / qn
+            sx = scales[g, 0]
+            sy = scales[g, 1]
+            sz = scales[g, 2]
+            # M = rotation * scales (column j scaled by s_j); Sigma = M M^T
+            a00 = (one - two * (y * y + z * z)) * sx
+            a01 = (two * (x * y - w * z)) * sy
+            a02 = (two * (x * z + w * y)) * sz
+            a10 = (two * (x * y + w * z)) * sx
+            a11 = (one - two * (x * x + z * z)) * sy
+            a12 = (two * (y * z - w * x)) * sz
+            a20 = (two * (x * z - w * y)) * sx
+            a21 = (two * (y * z + w * x)) * sy
+            a22 = (one - two * (x * x + y * y)) * sz
+            s00 = a00 * a00 + a01 * a01 + a02 * a02
+            s01 = a00 * a10 + a01 * a11 + a02 * a12
+            s02 = a00 * a20 + a01 * a21 + a02 * a22
+            s11 = a10 * a10 + a11 * a11 + a12 * a12
+            s12 = a10 * a20 + a11 * a21 + a12 * a22
+            s22 = a20 * a20 + a21 * a21 + a22 * a22
+            _project_one(means[i, 0], means[i, 1], means[i, 2], s00, s01, s02, s01, s11, s12, s02, s12, s22,
+                         R, t, center, k, sh, i, g, means2d, conics, colors, depths, radii)
+
+
+def _np_of(x, dtype):
+    return _np.ascontiguousarray(x.detach().numpy(), dtype=dtype)
+
+
+def _pose(R, t, dtype):
+    """World-to-camera pose in `dtype` (torch) as numpy, and the camera centre -(R^T t)."""
+    Rt, tt = torch.as_tensor(R).to(dtype), torch.as_tensor(t).to(dtype)
+    npd = _np.float64 if dtype == torch.float64 else _np.float32
+    center = -(Rt.T @ tt)
+    return _np_of(Rt, npd), _np_of(tt, npd), _np_of(center, npd)
+
+
+def _outputs(n, dtype):
+    return (_np.empty((n, 2), dtype), _np.empty((n, 3), dtype), _np.empty((n, 3), dtype), _np.empty(n, dtype),
+            _np.empty(n, dtype))
+
+
+def _threads(n):
+    from .numba_backend import _threads_for
+
+    return _threads_for(n if n >= PARALLEL_MIN else 0)
 
 
 def _project_covariances_numba(means, cov_world, sh, R, t, intrinsics, near):
     from ..geometry.sh import sh_degree
 
-    fx, fy, cx, cy, width, height = (float(v) for v in intrinsics)
     n, K = means.shape[0], sh.shape[1]
-    sh_degree(K)  # the same ValueError as the torch path for a bad coefficient count
-    if sh.dim() != 3 or sh.shape[0] != n or sh.shape[2] != 3 or cov_world.shape != (n, 3, 3):
+    if (sh.dim() != 3 or sh.shape[0] != n or sh.shape[2] != 3 or cov_world.shape != (n, 3, 3)
+            or means.shape != (n, 3)):
         return _project_covariances_torch(means, cov_world, sh, R, t, intrinsics, near=near)
-    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-    c = lambda x: _np.ascontiguousarray(x.detach().numpy())  # noqa: E731
-    Rn, tn = c(R), c(t)
-    center = -(Rn.T @ tn)
-    means2d = _np.empty((n, 2))
-    conics = _np.empty((n, 3))
-    colors = _np.empty((n, 3))
-    depths = _np.empty(n)
-    radii = _np.empty(n)
-    from .numba_backend import _threads_for
+    sh_degree(K)  # the same ValueError as the torch path for a bad coefficient count
+    dt = _np.float64 if means.dtype == torch.float64 else _np.float32
+    Rn, tn, center = _pose(R, t, means.dtype)
+    out = _outputs(n, dt)
+    with _threads(n):
+        _project_cov_kernel(_np_of(means, dt), _np_of(cov_world, dt), _np_of(sh, dt), Rn, tn, center,
+                            _constants(intrinsics, near, dt), *out)
+    return tuple(torch.from_numpy(o) for o in out)
 
-    with _threads_for(4 * n):
-        _project_kernel(c(means), c(cov_world), c(sh), Rn, tn, center, fx, fy, cx, cy, width, height, float(near),
-                        -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x,
-                        -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y, EPS2D,
-                        means2d, conics, colors, depths, radii)
-    f = torch.from_numpy
-    return f(means2d), f(conics), f(colors), f(depths), f(radii)
+
+def _project_numba(means, quats, log_scales, opacity_logits, sh, camera, near, cull):
+    from ..geometry.sh import sh_degree
+
+    n = means.shape[0]
+    dt = _np.float64 if means.dtype == torch.float64 else _np.float32
+    sh_degree(sh.shape[1])
+    k = _constants(intrinsics_of(camera), near, dt)
+    Rn, tn, center = _pose(camera.R, camera.t, means.dtype)
+    m = _np_of(means, dt)
+    with _threads(n):
+        if cull:
+            keep = _np.empty(n, _np.bool_)
+            _cull_kernel(m, Rn, tn, k, keep)
+            index = _np.flatnonzero(keep)
+        else:
+            index = _np.arange(n)
+        out = _outputs(index.shape[0], dt)
+        index_t = torch.from_numpy(index)
+        scales = _np_of(torch.exp(log_scales.detach()[index_t]), dt)
+        _project_full_kernel(m, _np_of(quats, dt), scales, _np_of(sh, dt), index, Rn, tn, center, k, *out)
+    index = index_t
+    means2d, conics, colors, z, radii = (torch.from_numpy(o) for o in out)
+    return Projected(means2d, conics, colors, torch.sigmoid(opacity_logits[index]), z, radii, index)
 
 
 def intrinsics_of(camera: Camera) -> tuple:
@@ -280,6 +431,9 @@ def intrinsics_of(camera: Camera) -> tuple:
 def project(means, quats, log_scales, opacity_logits, sh, camera: Camera, *, near: float = 0.01,
             cull: bool = True) -> Projected:
     """Project Gaussians into `camera`. Gaussians behind the near plane or off-screen are dropped."""
+    if (_fast_path_ok(means, quats, log_scales, opacity_logits, sh) and sh.dim() == 3 and sh.shape[2] == 3
+            and means.shape[1:] == (3,) and quats.shape[1:] == (4,) and log_scales.shape[1:] == (3,)):
+        return _project_numba(means, quats, log_scales, opacity_logits, sh, camera, near, cull)
     dtype = means.dtype
     index = frustum_cull(means, camera, near) if cull else torch.arange(means.shape[0])
     means, quats, log_scales = means[index], quats[index], log_scales[index]
