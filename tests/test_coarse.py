@@ -8,60 +8,21 @@ from photoreg.camera import Camera
 from photoreg.errors import InputError
 from photoreg.geometry.rotation import matrix_to_rotvec, rotvec_to_matrix
 from photoreg.geometry.sim3 import Sim3
-from photoreg.model import GaussianModel
 from photoreg.registration.coarse import (COARSE_BACKENDS, depth_ratio_scale, estimate_coarse, sample_depth)
 from photoreg.registration.matching import Matches, extract_features
 from photoreg.registration.retrieval import PairScore, rank_pairs
 from photoreg.registration.views import View
+from _scenes import corner_scene
 from photoreg.rendering import render
 
-C0 = 0.28209479177387814
 W, H = 96, 72
 
 
 # --- a tiny synthetic scene ------------------------------------------------------------------------
 
-def corner_scene(seed=0, L=1.5, h=1.0, n_base=1200, n_blob=800):
-    """Room corner: floor z=0 (x in [-L, L], y in [-h, h]), back wall y=h, side wall x=-L: a grey
-    base coat of flat Gaussians plus random grey-level blobs just in front of it (texture)."""
-    g = np.random.default_rng(seed)
-    area = np.array([4 * L * h, 4 * L * h, 4 * h * h])
-
-    def on_faces(n, s_lo, s_hi, flat, off):
-        face = g.choice(3, n, p=area / area.sum())
-        u, v = g.uniform(0, 1, (2, n))
-        x, y, z = (2 * u - 1) * L, (2 * v - 1) * h, 2 * v * h
-        p = np.select([face[:, None] == 0, face[:, None] == 1],
-                      [np.stack([x, y, np.full(n, off)], 1), np.stack([x, np.full(n, h - off), z], 1)],
-                      np.stack([np.full(n, -L + off), y, z], 1))
-        s = g.uniform(s_lo, s_hi, n)
-        ls = np.log(np.stack([s, s, s], 1))
-        ls[np.arange(n), np.array([2, 1, 0])[face]] = np.log(flat)
-        return p, ls
-
-    pb, lb = on_faces(n_base, 0.07, 0.1, 0.01, 0.0)
-    pk, lk = on_faces(n_blob, 0.03, 0.08, 0.005, 0.01)
-    cb = 0.5 + g.normal(0, 0.02, (n_base, 1)) * np.ones((1, 3))
-    ck = g.uniform(0.05, 0.95, (n_blob, 1)) * np.ones((1, 3)) + g.normal(0, 0.05, (n_blob, 3))
-    p, ls = np.concatenate([pb, pk]), np.concatenate([lb, lk])
-    c = np.clip(np.concatenate([cb, ck]), 0, 1)
-    n = len(p)
-    q = torch.zeros(n, 4)
-    q[:, 0] = 1
-    return GaussianModel(torch.tensor(p, dtype=torch.float32), q, torch.tensor(ls, dtype=torch.float32),
-                         torch.full((n,), 4.0), torch.tensor((c - 0.5) / C0, dtype=torch.float32)[:, None, :])
-
-
 def look_at(eye, target, fov_deg=60.0):
     """OpenCV camera at eye looking at target, world +z shown up."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    f = 0.5 * W / np.tan(np.radians(fov_deg) / 2)
-    return Camera.from_c2w(np.stack([x, y, z], 1), eye, fx=f, fy=f, cx=W / 2, cy=H / 2, width=W, height=H)
+    return Camera.look_at(eye, target, (0.0, 0.0, 1.0), fov_deg=fov_deg, width=W, height=H)
 
 
 def make_view(model, cam, idx=0):
