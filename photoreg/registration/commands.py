@@ -42,8 +42,11 @@ def _prepare_outdir(outdir, inputs, overwrite: bool) -> Path:
 
 
 def _config(args):
+    from ..rendering import gsplat_backend
     from .pipeline import RegistrationConfig
 
+    if args.backend == "gsplat" and not gsplat_backend.available():
+        raise InputError(None, "--backend gsplat needs a CUDA GPU and the gsplat package (pip install -e \".[cuda]\")")
     cfg = RegistrationConfig(progress=not args.quiet, seed=args.seed, backend=args.backend)
     if args.no_refine:
         cfg.refine = False
@@ -129,7 +132,7 @@ def _common(s):
     s.add_argument("--no-refine", action="store_true", help="skip photometric refinement")
     s.add_argument("--scale-stage", choices=["check", "on", "off"],
                    help="depth-ratio scale: report it (check, default), use it (on), or skip it")
-    s.add_argument("--backend", default="auto", help="renderer: auto, numba, torch, gsplat")
+    s.add_argument("--backend", default="auto", choices=["auto", "numba", "torch", "gsplat"], help="renderer")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--json", action="store_true", help="print registration.json")

@@ -110,10 +110,11 @@ def _project_covariances_torch(means, cov_world, sh, R, t, intrinsics, *, near: 
 # The kernels evaluate the torch path's expressions one Gaussian at a time, in the same order and
 # in the input dtype (every constant is passed in that dtype: a float32 input is computed in
 # float32 arithmetic, as torch does). The small matrix products follow what torch 2.13 (MKL) does
-# on CPU, measured: `means @ R.T`, the covariance einsum and the vector norms are sequential
-# fused multiply-adds (_fma), the batched M @ M^T and the SH einsum sequential plain products and
-# sums; exp() and sigmoid() stay in torch. The outputs are then bitwise those of the torch path
-# (tests/test_render.py checks this); a BLAS that sums in another order would differ in the last bit.
+# on CPU, measured: `means @ R.T`, the covariance einsum and the 3-vector norms are sequential
+# fused multiply-adds (_fma); the batched M @ M^T, the SH einsum and the quaternion (4-vector)
+# norm are sequential plain products and sums; `fx / z` is z.reciprocal() * fx; exp() and
+# sigmoid() stay in torch. The outputs are then bitwise those of the torch path
+# (benchmarks/register.py --check compares the two paths); a BLAS that sums in another order would differ in the last bit.
 # --------------------------------------------------------------------------------------------
 
 try:
@@ -229,9 +230,10 @@ if _numba is not None:
         fy = k[_K_FY]
         two = k[_K_TWO]
         zz2 = z * z
-        j00 = fx / z
+        rz = k[_K_ONE] / z  # torch evaluates `fx / z` as z.reciprocal() * fx
+        j00 = rz * fx
         j02 = -fx * tx / zz2
-        j11 = fy / z
+        j11 = rz * fy
         j12 = -fy * ty / zz2
         a = j00 * j00 * c00 + two * j00 * j02 * c02 + j02 * j02 * c22 + k[_K_EPS2D]
         b = j00 * j11 * c01 + j00 * j12 * c02 + j02 * j11 * c12 + j02 * j12 * c22
@@ -331,7 +333,7 @@ if _numba is not None:
             qx = quats[i, 1]
             qy = quats[i, 2]
             qz = quats[i, 3]
-            qn = math.sqrt(_fma(qz, qz, _fma(qy, qy, _fma(qx, qx, qw * qw))))
+            qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # torch's 4-norm: plain sums
             w = qw / qn
             x = qx / qn
             y = qy / qn
