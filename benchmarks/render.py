@@ -456,11 +456,12 @@ Written by `{cmd}` on {info['date']} (whole run {wall_s / 60:.1f} min).
 - torch {info['torch']} ({info['torch_threads']} intra-op thread(s)), numba {info['numba']}
   ({info['numba_threads']} thread(s), threading layer {info['numba_layer']}), OMP_WAIT_POLICY
   {info.get('omp_wait_policy', 'unset')} (photoreg sets PASSIVE unless it is set). Threads: {thr_line}.
-  One thread each is the script's default: on this shared, oversubscribed machine (load average
-  around 6 on 2 cores while this was developed) 2 threads were slower for both libraries (a check
-  at 10k Gaussians x 128 px: torch's tiled compositing forward 1.4 s with 2 threads vs 0.4 s with 1;
-  numba at 50k x 256 px about the same either way), as a thread team waits for its slowest, descheduled
-  member. On a quiet machine use `--threads 2` or `--threads 0`.
+  One thread each is the script's default: this machine's 2 cores are shared with other jobs (load
+  average 4 to 7 while this was developed), and 2 threads gave no gain there (a `--quick` check at
+  50k Gaussians x 256 px, OMP_WAIT_POLICY=PASSIVE: render() f+b numba 743 ms / torch 10.7 s with 2
+  threads, 611 ms / 7.0 s with 1, 678 ms / 5.5 s with the libraries' defaults); without passive
+  waiting, 2 threads were several times slower for torch. On a quiet machine use `--threads 2`
+  or `--threads 0`.
 - Timed passes per measurement: {args.repeats} where the first forward+backward pass took under
   {args.fast_s:g} s, {args.repeats_mid} up to {args.slow_s:g} s, {args.repeats_slow} up to {args.vslow_s:g} s,
   1 beyond (as many forward-only passes as forward+backward ones); the first pass counts (it

@@ -120,11 +120,14 @@ def test_cli_register_unrelated_exits_3(tmp_path, capsys):
 
 def test_cli_demo_writes_outputs(tmp_path, capsys):
     out = tmp_path / "demo"
-    code = main(["demo", "-o", str(out), "--seed", "2", "--overlap", "0.5", "--quiet", "--gaussians", "30000"])
+    # accuracy with refinement is checked above; this checks the command and its files (coarse only)
+    code = main(["demo", "-o", str(out), "--seed", "2", "--overlap", "0.5", "--quiet", "--gaussians", "30000",
+                 "--no-refine"])
     assert code == 0, capsys.readouterr().err
     doc = json.loads((out / "registration.json").read_text())
     errors = doc["demo"]["errors"]
-    assert errors["final"]["rotation_deg"] < 0.3
+    assert errors["final"]["rotation_deg"] < 1.0 and errors["final"]["scale_rel"] < 0.02
+    assert "refine" not in doc["stages"]
     assert errors["psnr_fused"] > errors["psnr_fused_with_true_transform"] - 0.5
     for name in ("fused.ply", "model_a.ply", "model_b.ply", "cameras_a.json", "cameras_b.json"):
         assert (out / name).exists()
