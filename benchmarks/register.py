@@ -32,10 +32,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import photoreg  # first: it sets OMP_WAIT_POLICY=PASSIVE, which only counts before torch is imported
+
 import numpy as np
 import torch
-
-import photoreg
 from photoreg.demo.run import make_demo_pair
 from photoreg.eval.metrics import transform_errors
 from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
@@ -243,6 +243,10 @@ def main():
     ap.add_argument("--repeats", type=int, default=1, help="registrations per pair (the table lists each)")
     ap.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a RegistrationConfig field")
     ap.add_argument("--threads", type=int, help="torch and numba thread count (default: leave as is)")
+    ap.add_argument("--torch-threads", type=int, help="torch thread count only")
+    ap.add_argument("--numba-threads", type=int, help="numba thread count only")
+    ap.add_argument("--torch-projection", action="store_true",
+                    help="baseline: turn the numba projection fast paths off (the torch path, as before them)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile the 100k run, top N functions")
     ap.add_argument("--check", action="store_true", help="check the projection fast path is bitwise the torch path")
     ap.add_argument("--cli", action="store_true", help="also time `photoreg register` (a subprocess) on the files")
@@ -251,20 +255,26 @@ def main():
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
 
-    if args.threads:
-        import numba
+    import numba
 
-        torch.set_num_threads(args.threads)
-        numba.set_num_threads(args.threads)
+    if args.threads or args.torch_threads:
+        torch.set_num_threads(args.torch_threads or args.threads)
+    if args.threads or args.numba_threads:
+        numba.set_num_threads(args.numba_threads or args.threads)
+    if args.torch_projection:
+        from photoreg.rendering import projection
+
+        projection._numba = None  # _fast_path_ok() is then False everywhere
     overrides = _parse_set(args.set)
     config = RegistrationConfig(**overrides)
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
     for s in sizes:
         if s not in SIZES:
             raise SystemExit(f"unknown size {s!r} (choose from {', '.join(SIZES)})")
-    import numba
 
     threads = f"torch {torch.get_num_threads()} threads, numba {numba.get_num_threads()} threads"
+    if args.torch_projection:
+        threads += ", numba projection fast paths OFF (baseline)"
     print(f"machine: {_machine()}; {threads}; load {_load()}", flush=True)
     t_warm = warmup()
     print(f"warm-up (numba kernels loaded from cache or compiled): {t_warm:.1f} s", flush=True)

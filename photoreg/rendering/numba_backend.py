@@ -550,6 +550,27 @@ def bin_gaussians(means2d, radii, depths, width, height):
     return dict(order=order, offsets=offsets, ids=ids, tiles_x=tiles_x, tiles_y=tiles_y)
 
 
+def tile_lists(means2d, radii, width, height, depths=None):
+    """Per-tile Gaussian lists in torch_backend.bin_gaussians' format, from the numba binning.
+
+    Returns (ids (I,) int64, offsets (n_tiles + 1,) int64) as tensors: tile t owns the input
+    indices ids[offsets[t]:offsets[t+1]], front to back (stable in depth; in index order when
+    `depths` is None).  The same lists as torch_backend.bin_gaussians (the same tile rule, see
+    :func:`composite`), at a fraction of the cost: the forward-mode compositor (jvp.py) bins
+    every view of every refinement step."""
+    n = means2d.shape[0]
+    if depths is None:
+        depths = torch.zeros(n, dtype=torch.float64)
+    tiles_x = (int(width) + TILE_SIZE - 1) // TILE_SIZE
+    tiles_y = (int(height) + TILE_SIZE - 1) // TILE_SIZE
+    with _threads_for(4 * n):
+        z = np.ones((n, 3))
+        order, P = _prepare(means2d, torch.from_numpy(z), torch.from_numpy(z), torch.from_numpy(z[:, 0]), depths,
+                            radii)
+        offsets, ids, _, _ = _bin_kernel(P, tiles_x, tiles_y, TILE_SIZE, _N_CHUNKS)
+    return torch.from_numpy(order[ids]), torch.from_numpy(offsets)
+
+
 def _tile_order(n_tiles):
     """Tiles in a scattered order (t = i * stride mod n_tiles, stride ~ 0.618 n_tiles and coprime
     with it), so that the contiguous blocks of iterations numba hands to each thread cover the
