@@ -501,16 +501,69 @@ def _to_torch(a, dtype, device):
     return t if device.type == "cpu" else t.to(device)
 
 
+@njit(cache=True)
+def _radix_depth_order(d):
+    """Stable argsort of float64 values ascending, NaN last: LSD radix sort, 8-bit digits, on an
+    order-preserving integer image of the IEEE bits (-0.0 taken as +0.0, every NaN as the largest
+    key). Digit passes where all keys agree are skipped (float32 depths held in float64 leave the
+    low 29 bits zero, and the depths of one view share most exponent bits), so it is usually a
+    few passes of O(n)."""
+    n = d.shape[0]
+    dd = d + 0.0  # -0.0 -> +0.0
+    bits = dd.view(np.uint64)
+    keys = np.empty(n, np.uint64)
+    top = np.uint64(1) << np.uint64(63)
+    for i in range(n):
+        if d[i] != d[i]:
+            keys[i] = ~np.uint64(0)
+        else:
+            b = bits[i]
+            keys[i] = ~b if b & top else b | top
+    order = np.arange(n)
+    k2 = np.empty(n, np.uint64)
+    o2 = np.empty(n, np.int64)
+    count = np.zeros((8, 257), np.int64)
+    for i in range(n):  # all eight digit histograms in one pass
+        kk = keys[i]
+        for p in range(8):
+            count[p, ((kk >> np.uint64(8 * p)) & np.uint64(255)) + 1] += 1
+    for p in range(8):
+        if count[p, 1:].max() == n:  # every key has the same digit here: nothing would move
+            continue
+        c = count[p]
+        for j in range(256):
+            c[j + 1] += c[j]
+        sh = np.uint64(8 * p)
+        for i in range(n):
+            kk = keys[i]
+            dgt = (kk >> sh) & np.uint64(255)
+            e = c[dgt]
+            k2[e] = kk
+            o2[e] = order[i]
+            c[dgt] = e + 1
+        keys, k2 = k2, keys
+        order, o2 = o2, order
+    return order
+
+
+# below this many depths numpy's argsort is as fast (and needs no compiled code)
+RADIX_MIN = 4096
+
+
 def depth_order(depths):
     """Front-to-back order: argsort of depth ascending, ties broken by index (= a stable sort),
     NaN depths last.
 
-    When the depths are float32 values (also float32 values held in float64), (depth, index) is
-    packed into one unique int64 key, so numpy's fast unstable sort gives the stable order."""
+    From RADIX_MIN depths up, a stable radix sort in numba (the same order, several times faster
+    than numpy's sorts). Below, when the depths are float32 values (also float32 values held in
+    float64), (depth, index) is packed into one unique int64 key, so numpy's fast unstable sort
+    gives the stable order."""
     d = np.asarray(depths)
     n = d.shape[0]
     if n < 2:
         return np.arange(n, dtype=np.int64)
+    if n >= RADIX_MIN and d.dtype in (np.float32, np.float64):
+        return _radix_depth_order(np.ascontiguousarray(d, dtype=np.float64))
     with np.errstate(over="ignore", invalid="ignore"):
         d32 = d.astype(np.float32)
     if d.dtype == np.float32 or np.array_equal(d32, d, equal_nan=True):
