@@ -47,6 +47,44 @@ ROOT = Path(__file__).resolve().parent.parent
 SIZES = {"demo": 40_000, "100k": 420_000}
 STAGES = ("views", "retrieval", "coarse", "scale", "refine")
 TARGET = {"total_s": 60.0, "rotation_deg": 0.2, "translation_pct": 0.5, "scale_pct": 0.5}
+# --variants: what registration-side changes would save (NOT the defaults; measured, not adopted).
+# "jvp_numba_binning" swaps the forward-mode compositor's torch tile binning for numba_backend.tile_lists
+# (the same lists) by monkeypatching; the others are RegistrationConfig fields.
+VARIANTS = {
+    "widths_64_128": {"refine_widths": (64, 128)},
+    "widths_128_256": {"refine_widths": (128, 256)},
+    "iters_5": {"refine_iters": 5},
+    "views_6": {"refine_views": 6},
+    "widths_64_128_iters_5": {"refine_widths": (64, 128), "refine_iters": 5},
+    "widths_64_128_views_6": {"refine_widths": (64, 128), "refine_views": 6},
+    "jvp_numba_binning": {"_patch": "jvp_numba_binning"},
+}
+
+
+class rendering_mode:
+    """Context: baseline=True turns this round's rendering speed-ups off (the numba projection fast
+    paths and the radix depth sort), giving the renderer as it was before them, for before/after
+    numbers in one session. patch="jvp_numba_binning" makes jvp.py bin tiles with numba."""
+
+    def __init__(self, baseline: bool = False, patch: str | None = None):
+        self.baseline, self.patch = baseline, patch
+
+    def __enter__(self):
+        from photoreg.rendering import jvp, numba_backend, projection
+
+        self.saved = (projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians)
+        if self.baseline:
+            projection._numba = None  # _fast_path_ok() is then False everywhere
+            numba_backend.RADIX_MIN = 1 << 62
+        if self.patch == "jvp_numba_binning":
+            jvp.bin_gaussians = lambda m, r, w, h, depths=None: numba_backend.tile_lists(m, r, w, h, depths=depths)
+        return self
+
+    def __exit__(self, *exc):
+        from photoreg.rendering import jvp, numba_backend, projection
+
+        projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians = self.saved
+        return False
 
 
 def _versions() -> dict:
@@ -146,18 +184,20 @@ def make_pair(size: str, workdir: Path, overlap: float, seed: int) -> dict:
             "extent": float(d["meta"]["extent"]), "generation_s": t_gen, "load_s": t_load, "workdir": workdir}
 
 
-def run_one(pair: dict, config: RegistrationConfig, profile: int = 0) -> dict:
+def run_one(pair: dict, config: RegistrationConfig, profile: int = 0, label: str = "default",
+            baseline: bool = False, patch: str | None = None) -> dict:
     x = pair["inputs"]
     load_before = _load()
     prof = cProfile.Profile() if profile else None
     t0, c0 = time.perf_counter(), time.process_time()
-    if prof:
-        prof.enable()
-    result = register(x["model_a"], x["model_b"], x["cams_a"], x["cams_b"], config=config)
-    if prof:
-        prof.disable()
+    with rendering_mode(baseline, patch):
+        if prof:
+            prof.enable()
+        result = register(x["model_a"], x["model_b"], x["cams_a"], x["cams_b"], config=config)
+        if prof:
+            prof.disable()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    row = {"size": pair["size"], "scene_gaussians": pair["scene_gaussians"], "n_a": len(x["model_a"]),
+    row = {"label": label, "size": pair["size"], "scene_gaussians": pair["scene_gaussians"], "n_a": len(x["model_a"]),
            "n_b": len(x["model_b"]), "success": bool(result.success), "confidence": float(result.confidence),
            "timings": {k: float(v) for k, v in result.timings.items()}, "wall_s": wall, "cpu_s": cpu,
            "load_before": load_before, "load_after": _load(),
@@ -196,13 +236,13 @@ def within_target(row: dict) -> bool:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| pair | Gaussians A / B | " + " | ".join(STAGES) + " | other | total wall (s) | CPU (s) | rotation (deg) | "
+    head = ("| pair | run | Gaussians A / B | " + " | ".join(STAGES) + " | other | total wall (s) | CPU (s) | rotation (deg) | "
             "translation (% extent) | scale (%) | success (conf.) | load before / after |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         t, e = r["timings"], r.get("errors", {})
         f = lambda k: f"{e[k]:.3f}" if k in e else "n/a"  # noqa: E731
-        lines.append(f"| {r['size']} (scene {r['scene_gaussians'] // 1000}k) | {r['n_a']:,} / {r['n_b']:,} | "
+        lines.append(f"| {r['size']} (scene {r['scene_gaussians'] // 1000}k) | {r['label']} | {r['n_a']:,} / {r['n_b']:,} | "
                      + " | ".join(f"{t.get(s, float('nan')):.1f}" for s in STAGES)
                      + f" | {t['other']:.1f} | **{r['wall_s']:.1f}** | {r['cpu_s']:.1f} | {f('rotation_deg')} | {f('translation_pct')} | "
                      f"{f('scale_pct')} | {r['success']} ({r['confidence']:.2f}) | {r['load_before']} / {r['load_after']} |")
@@ -245,9 +285,10 @@ def main():
     ap.add_argument("--threads", type=int, help="torch and numba thread count (default: leave as is)")
     ap.add_argument("--torch-threads", type=int, help="torch thread count only")
     ap.add_argument("--numba-threads", type=int, help="numba thread count only")
-    ap.add_argument("--torch-projection", action="store_true",
-                    help="baseline: turn the numba projection fast paths off (the torch path, as before them)")
-    ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile the 100k run, top N functions")
+    ap.add_argument("--compare-baseline", action="store_true",
+                    help="also run each pair with this round's rendering speed-ups off (before/after, alternating)")
+    ap.add_argument("--variants", default="", help="also run these non-default variants: " + ", ".join(VARIANTS))
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="also run the 100k pair once under cProfile (its own row), top N functions")
     ap.add_argument("--check", action="store_true", help="check the projection fast path is bitwise the torch path")
     ap.add_argument("--cli", action="store_true", help="also time `photoreg register` (a subprocess) on the files")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "register.md"))
@@ -261,10 +302,6 @@ def main():
         torch.set_num_threads(args.torch_threads or args.threads)
     if args.threads or args.numba_threads:
         numba.set_num_threads(args.numba_threads or args.threads)
-    if args.torch_projection:
-        from photoreg.rendering import projection
-
-        projection._numba = None  # _fast_path_ok() is then False everywhere
     overrides = _parse_set(args.set)
     config = RegistrationConfig(**overrides)
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
@@ -273,8 +310,6 @@ def main():
             raise SystemExit(f"unknown size {s!r} (choose from {', '.join(SIZES)})")
 
     threads = f"torch {torch.get_num_threads()} threads, numba {numba.get_num_threads()} threads"
-    if args.torch_projection:
-        threads += ", numba projection fast paths OFF (baseline)"
     print(f"machine: {_machine()}; {threads}; load {_load()}", flush=True)
     t_warm = warmup()
     print(f"warm-up (numba kernels loaded from cache or compiled): {t_warm:.1f} s", flush=True)
@@ -290,12 +325,26 @@ def main():
             if args.check:
                 checks.append(f"[{size}]\n" + check_projection(pair))
                 print(checks[-1], flush=True)
+            runs = []
             for rep in range(args.repeats):
-                row = run_one(pair, config, profile=args.profile if size == "100k" and rep == 0 else 0)
+                runs.append(("default" if not overrides else "modified config", config, False, None, rep))
+                if args.compare_baseline:
+                    runs.append(("before (baseline rendering)", config, True, None, rep))
+            for name in [v for v in args.variants.split(",") if v]:
+                if name not in VARIANTS:
+                    raise SystemExit(f"unknown variant {name!r} (choose from {', '.join(VARIANTS)})")
+                fields = {k: val for k, val in VARIANTS[name].items() if not k.startswith("_")}
+                runs.append((f"variant {name}", RegistrationConfig(**{**overrides, **fields}), False,
+                             VARIANTS[name].get("_patch"), 0))
+            if args.profile and size == "100k":  # a separate run: cProfile's overhead stays out of the other rows
+                runs.append((runs[0][0] + ", under cProfile", config, False, None, 0))
+            for label, cfg, baseline, patch, rep in runs:
+                prof_n = args.profile if label.endswith("under cProfile") else 0
+                row = run_one(pair, cfg, profile=prof_n, label=label, baseline=baseline, patch=patch)
                 row["repeat"] = rep
                 rows.append(row)
                 e = row.get("errors", {})
-                print(f"[{size}] " + ", ".join(f"{k} {v:.1f}s" for k, v in row["timings"].items())
+                print(f"[{size}] {label}: " + ", ".join(f"{k} {v:.1f}s" for k, v in row["timings"].items())
                       + f"; wall {row['wall_s']:.1f} s (CPU {row['cpu_s']:.1f} s); rotation {e.get('rotation_deg', float('nan')):.3f} deg, "
                       f"translation {e.get('translation_pct', float('nan')):.3f} %, scale {e.get('scale_pct', float('nan')):.3f} %; "
                       f"success {row['success']} ({row['confidence']:.2f}); refine iterations {row['refine_iterations']}; "
@@ -359,16 +408,24 @@ def render_report(rows, args, overrides, threads, t_warm, checks, cli_rows) -> s
         "",
         f"Target for the 100k pair: total under {TARGET['total_s']:.0f} s with rotation < {TARGET['rotation_deg']} deg, "
         f"translation < {TARGET['translation_pct']} %, scale < {TARGET['scale_pct']} %: "
-        + ", ".join(f"{r['size']} run {r['repeat']}: {'met' if within_target(r) else 'not met'}"
-                    for r in rows if r["size"] == "100k") + ".",
+        + ", ".join(f"{r['label']} run {r['repeat']}: {'met' if within_target(r) else 'not met'}"
+                    for r in rows if r["size"] == "100k" and not r["label"].endswith("cProfile")) + ".",
     ]
     if cli_rows:
         lines += ["", "CLI:", ""] + [f"- {c}" for c in cli_rows]
     if checks:
         lines += ["", "Projection fast path vs torch path:", "", "```", *checks, "```"]
+    if any(r["label"].startswith("before") for r in rows):
+        lines += ["", "`before (baseline rendering)`: the same run with this round's rendering speed-ups switched off "
+                  "in-process (numba projection fast paths, radix depth sort): the renderer as it was before them. "
+                  "Both give bitwise the same projections, hence the same registration."]
+    if any(r["label"].startswith("variant") for r in rows):
+        lines += ["", "`variant ...` rows are NOT the defaults: registration-side changes measured for what they would "
+                  "save (see VARIANTS in the script); `jvp_numba_binning` replaces the forward-mode compositor's torch "
+                  "tile binning with `numba_backend.tile_lists` (identical lists) by monkeypatching."]
     for r in rows:
         if r.get("profile"):
-            lines += ["", f"## cProfile of the {r['size']} run", "", "```", r["profile"].strip(), "```"]
+            lines += ["", f"## cProfile of the {r['size']} {r['label']} run", "", "```", r["profile"].strip(), "```"]
     return "\n".join(lines) + "\n"
 
 

@@ -268,32 +268,55 @@ if _numba is not None:
         d0 = d0 / nrm
         d1 = d1 / nrm
         d2 = d2 / nrm
+        # the basis values once (each is rounded as sh_basis() rounds it), then per channel the
+        # einsum's sequential sum of basis * coefficient
         K = sh.shape[1]
+        zero = k[_K_ZERO]
+        b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = zero
+        b9 = b10 = b11 = b12 = b13 = b14 = b15 = zero
+        if K > 1:
+            b1 = k[_K_NC1] * d1
+            b2 = k[_K_C1] * d2
+            b3 = k[_K_NC1] * d0
+        if K > 4:
+            xx = d0 * d0
+            yy = d1 * d1
+            zz = d2 * d2
+            b4 = k[_K_C2] * d0 * d1
+            b5 = k[_K_C2 + 1] * d1 * d2
+            b6 = k[_K_C2 + 2] * (two * zz - xx - yy)
+            b7 = k[_K_C2 + 3] * d0 * d2
+            b8 = k[_K_C2 + 4] * (xx - yy)
+            if K > 9:
+                three = k[_K_THREE]
+                four = k[_K_FOUR]
+                b9 = k[_K_C3] * d1 * (three * xx - yy)
+                b10 = k[_K_C3 + 1] * d0 * d1 * d2
+                b11 = k[_K_C3 + 2] * d1 * (four * zz - xx - yy)
+                b12 = k[_K_C3 + 3] * d2 * (two * zz - three * xx - three * yy)
+                b13 = k[_K_C3 + 4] * d0 * (four * zz - xx - yy)
+                b14 = k[_K_C3 + 5] * d2 * (xx - yy)
+                b15 = k[_K_C3 + 6] * d0 * (xx - three * yy)
         for ch in range(3):
             acc = k[_K_C0] * sh[gs, 0, ch]
             if K > 1:
-                acc += k[_K_NC1] * d1 * sh[gs, 1, ch]
-                acc += k[_K_C1] * d2 * sh[gs, 2, ch]
-                acc += k[_K_NC1] * d0 * sh[gs, 3, ch]
+                acc += b1 * sh[gs, 1, ch]
+                acc += b2 * sh[gs, 2, ch]
+                acc += b3 * sh[gs, 3, ch]
             if K > 4:
-                xx = d0 * d0
-                yy = d1 * d1
-                zz = d2 * d2
-                acc += k[_K_C2] * d0 * d1 * sh[gs, 4, ch]
-                acc += k[_K_C2 + 1] * d1 * d2 * sh[gs, 5, ch]
-                acc += k[_K_C2 + 2] * (two * zz - xx - yy) * sh[gs, 6, ch]
-                acc += k[_K_C2 + 3] * d0 * d2 * sh[gs, 7, ch]
-                acc += k[_K_C2 + 4] * (xx - yy) * sh[gs, 8, ch]
+                acc += b4 * sh[gs, 4, ch]
+                acc += b5 * sh[gs, 5, ch]
+                acc += b6 * sh[gs, 6, ch]
+                acc += b7 * sh[gs, 7, ch]
+                acc += b8 * sh[gs, 8, ch]
                 if K > 9:
-                    three = k[_K_THREE]
-                    four = k[_K_FOUR]
-                    acc += k[_K_C3] * d1 * (three * xx - yy) * sh[gs, 9, ch]
-                    acc += k[_K_C3 + 1] * d0 * d1 * d2 * sh[gs, 10, ch]
-                    acc += k[_K_C3 + 2] * d1 * (four * zz - xx - yy) * sh[gs, 11, ch]
-                    acc += k[_K_C3 + 3] * d2 * (two * zz - three * xx - three * yy) * sh[gs, 12, ch]
-                    acc += k[_K_C3 + 4] * d0 * (four * zz - xx - yy) * sh[gs, 13, ch]
-                    acc += k[_K_C3 + 5] * d2 * (xx - yy) * sh[gs, 14, ch]
-                    acc += k[_K_C3 + 6] * d0 * (xx - three * yy) * sh[gs, 15, ch]
+                    acc += b9 * sh[gs, 9, ch]
+                    acc += b10 * sh[gs, 10, ch]
+                    acc += b11 * sh[gs, 11, ch]
+                    acc += b12 * sh[gs, 12, ch]
+                    acc += b13 * sh[gs, 13, ch]
+                    acc += b14 * sh[gs, 14, ch]
+                    acc += b15 * sh[gs, 15, ch]
             col = acc + k[_K_HALF]
             colors[g, ch] = col if not (col < k[_K_ZERO]) else k[_K_ZERO]  # clamp_min(0), NaN stays
 
