@@ -219,7 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _extra_commands():
     """Commands defined next to the features they drive (registration, demo)."""
-    cmds = []
+    from .io.commands import add_commands as add_io_commands  # convert
+
+    cmds = [add_io_commands]
     try:
         from .registration.commands import add_commands
 

@@ -314,10 +314,10 @@ def test_load_save_dispatch(tmp_path):
     m = _random_model(rng, 4, 0)
     save_model(m, tmp_path / "a.PLY")
     _assert_models_identical(m, load_model(tmp_path / "a.PLY"))
-    with pytest.raises(InputError, match=r"unsupported model format '\.xyz' \(supported: \.ply\)"):
+    with pytest.raises(InputError, match=r"unsupported model format '\.xyz' \(supported: \.ply, .*\.spz"):
         load_model(tmp_path / "a.xyz")
     with pytest.raises(InputError, match="unsupported model format"):
-        save_model(m, tmp_path / "a.splat")
+        save_model(m, tmp_path / "a.obj")
 
 
 def test_large_model_is_fast(tmp_path):

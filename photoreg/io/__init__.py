@@ -7,18 +7,37 @@ from pathlib import Path
 from ..errors import InputError
 from ..model import GaussianModel
 from .cameras import read_cameras, read_colmap_cameras_bin, read_colmap_points3d, write_cameras_json
+from .compressed_ply import read_compressed_ply, read_model_ply
 from .ply import read_ply, read_ply_vertices, write_ply
+from .splat import read_splat, write_splat
+from .spz import read_spz, write_spz
 
 __all__ = [
     "read_ply", "write_ply", "read_ply_vertices", "read_cameras", "write_cameras_json",
     "read_colmap_cameras_bin", "read_colmap_points3d", "load_model", "save_model",
-    "MODEL_FORMATS",
+    "MODEL_FORMATS", "read_splat", "write_splat", "read_spz", "write_spz", "read_compressed_ply",
 ]
 
-MODEL_FORMATS = {".ply": (read_ply, write_ply)}
+
+def _write_compressed_ply(model, path):
+    raise InputError(path, "writing SuperSplat compressed PLY is not supported (photoreg reads it); "
+                           "write .spz or .splat for a compact file, or a plain .ply")
+
+
+# extension -> (reader, writer). A .ply is read as compressed PLY when its header says so.
+MODEL_FORMATS = {
+    ".ply": (read_model_ply, write_ply),
+    ".compressed.ply": (read_model_ply, _write_compressed_ply),
+    ".splat": (read_splat, write_splat),
+    ".spz": (read_spz, write_spz),
+}
 
 
 def _format(path) -> tuple:
+    name = Path(path).name.lower()
+    for ext in MODEL_FORMATS:
+        if ext.count(".") > 1 and name.endswith(ext):
+            return MODEL_FORMATS[ext]
     ext = Path(path).suffix.lower()
     if ext not in MODEL_FORMATS:
         shown = ext or "(no extension)"

@@ -1,0 +1,51 @@
+"""`photoreg convert`: model format conversion, chosen by the file extensions."""
+
+from __future__ import annotations
+
+import json
+import os
+
+# What each output format cannot keep, to tell the user.
+_LOSSES = {
+    ".splat": "8-bit colour/opacity/rotation, SH degrees 1-3 and extra properties dropped",
+    ".spz": "quantised (24-bit positions, 8-bit scales/colour/opacity/SH, 32-bit rotation), "
+            "extra properties dropped",
+}
+
+
+def _out_ext(path: str) -> str:
+    from . import _format, MODEL_FORMATS
+
+    _format(path)  # InputError for an unknown extension
+    name = os.path.basename(path).lower()
+    return next(e for e in sorted(MODEL_FORMATS, key=len, reverse=True) if name.endswith(e))
+
+
+def cmd_convert(args) -> int:
+    from ..cli import check_output
+    from . import load_model, save_model
+
+    ext = _out_ext(args.output)
+    out = check_output(args.output, [args.input], args.overwrite)
+    model = load_model(args.input)
+    save_model(model, out)
+    degree_out = 0 if ext == ".splat" else model.sh_degree
+    payload = {"input": str(args.input), "output": str(out), "format": ext, "gaussians": len(model),
+               "sh_degree_in": model.sh_degree, "sh_degree_out": degree_out,
+               "bytes": os.path.getsize(out), "precision": _LOSSES.get(ext, "float32, lossless")}
+    if args.json:
+        print(json.dumps(payload, indent=2))
+    else:
+        print(f"wrote {out} ({len(model):,} Gaussians, SH degree {model.sh_degree}"
+              + (f" -> {degree_out}" if degree_out != model.sh_degree else "")
+              + f", {payload['bytes']:,} bytes; {payload['precision']})")
+    return 0
+
+
+def add_commands(sub) -> None:
+    s = sub.add_parser("convert", help="convert a model between .ply, .splat, .spz (and read compressed .ply)")
+    s.add_argument("input", help="model file (.ply, .compressed.ply, .splat, .spz)")
+    s.add_argument("output", help="output model file (.ply, .splat, .spz)")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.set_defaults(func=cmd_convert)
