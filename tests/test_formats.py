@@ -34,8 +34,10 @@ def _model(n=3000, degree=3, seed=0, span=5.0):
 
 
 def _rotation_error_deg(qa, qb):
-    d = (qa.double() * qb.double()).sum(1).abs().clamp(max=1.0)
-    return float((2 * torch.acos(d)).max()) * 180 / math.pi
+    qa, qb = qa.double(), qb.double()
+    qb = qb * torch.sign((qa * qb).sum(1, keepdim=True))  # q and -q are the same rotation
+    half = torch.asin(((qa - qb).norm(dim=1) / 2).clamp(max=1.0))  # stable near 0, unlike acos
+    return float((4 * half).max()) * 180 / math.pi
 
 
 def _alpha_err(a, b):
