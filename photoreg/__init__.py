@@ -16,16 +16,18 @@ import os as _os
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from .camera import Camera
-from .errors import InputError, PhotoregError, RegistrationFailed
+from .errors import InputError, ModelsLeftOut, PhotoregError, RegistrationFailed
 from .geometry.sim3 import Sim3, umeyama
 from .geometry.transform import transform_model
 from .model import GaussianModel
 from .rendering import RenderOutput, render
 from .io import load_model, read_cameras, save_model, write_cameras_json
 from .registration.pipeline import RegistrationConfig, RegistrationResult, register
+from .registration.multi import MultiConfig, MultiRegistrationResult, register_many
 
 __all__ = [
-    "Camera", "GaussianModel", "InputError", "PhotoregError", "RegistrationConfig", "RegistrationFailed",
-    "RegistrationResult", "RenderOutput", "Sim3", "load_model", "read_cameras", "register", "render",
-    "save_model", "transform_model", "umeyama", "write_cameras_json",
+    "Camera", "GaussianModel", "InputError", "ModelsLeftOut", "MultiConfig", "MultiRegistrationResult",
+    "PhotoregError", "RegistrationConfig", "RegistrationFailed", "RegistrationResult", "RenderOutput", "Sim3",
+    "load_model", "read_cameras", "register", "register_many", "render", "save_model", "transform_model", "umeyama",
+    "write_cameras_json",
 ]

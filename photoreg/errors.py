@@ -22,3 +22,13 @@ class RegistrationFailed(PhotoregError):
     """Registration ran but its result cannot be trusted. Exit status 3."""
 
     exit_code = 3
+
+
+class ModelsLeftOut(PhotoregError):
+    """Some input models connect to no other model and were left out of the result. Exit status 4."""
+
+    exit_code = 4
+
+    def __init__(self, message: str, left_out=()):
+        self.left_out = list(left_out)
+        super().__init__(message)

@@ -65,8 +65,10 @@ def cmd_register(args) -> int:
     from ..io import load_model, read_cameras, save_model
     from .pipeline import register
 
-    if len(args.models) != 2:
-        raise InputError(None, f"register takes two models for now, got {len(args.models)}")
+    if len(args.models) != 2 or getattr(args, "cameras", None):  # any number of models: multi_commands.py
+        from .multi_commands import cmd_register_many
+
+        return cmd_register_many(args)
     outdir = _prepare_outdir(args.output, args.models, args.overwrite)
     a, b = (load_model(p) for p in args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
@@ -104,6 +106,10 @@ def _report(args, result, outdir, extra: str = ""):
 def cmd_demo(args) -> int:
     from ..demo.run import run_demo, write_demo_outputs
 
+    if getattr(args, "models", None) is not None:  # demo with N models: multi_commands.py
+        from .multi_commands import cmd_demo_many
+
+        return cmd_demo_many(args)
     if not 0.05 <= args.overlap <= 0.9:
         raise InputError(None, f"--overlap must be in [0.05, 0.9], got {args.overlap}")
     outdir = _prepare_outdir(args.output, [], args.overwrite)
@@ -139,6 +145,8 @@ def _common(s):
 
 
 def add_commands(sub) -> None:
+    from .multi_commands import add_demo_options, add_register_options
+
     s = sub.add_parser("register", help="register model B (and more) into model A's frame and fuse them")
     s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
     s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP)")
@@ -149,11 +157,13 @@ def add_commands(sub) -> None:
     s.add_argument("--retrieval", choices=["sift", "dinov2"])
     s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")
     s.add_argument("--coarse", choices=["keypoints", "dust3r"])
+    add_register_options(s)
     _common(s)
     s.set_defaults(func=cmd_register)
 
     s = sub.add_parser("demo", help="built-in demonstration on a procedural room with a known transform")
     s.add_argument("--overlap", type=float, default=0.5)
     s.add_argument("--gaussians", type=int, default=40_000, help="Gaussians in the generated scene")
+    add_demo_options(s)
     _common(s)
     s.set_defaults(func=cmd_demo)

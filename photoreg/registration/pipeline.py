@@ -117,6 +117,13 @@ def _cameras_for(model, cameras, config, name):
     return auto_cameras(model, config.n_views, config.match_width, h, seed=config.seed)
 
 
+def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: RegistrationConfig):
+    """(cameras, views) of one model exactly as register() renders them."""
+    _, extent, _ = robust_bounds(model)
+    cams = _cameras_for(model, cameras, config, "")
+    return cams, render_views(model, cams, backend=config.backend, near=1e-3 * extent)
+
+
 def confidence_from(evidence: dict) -> tuple[float, str]:
     """Combine independent evidence into a confidence in [0, 1] and the weakest reason."""
     terms = {
@@ -135,8 +142,13 @@ def confidence_from(evidence: dict) -> tuple[float, str]:
 
 
 def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Camera] | None = None,
-             cameras_b: list[Camera] | None = None, config: RegistrationConfig | None = None) -> RegistrationResult:
-    """Find the Sim(3) that maps model_b into model_a's frame."""
+             cameras_b: list[Camera] | None = None, config: RegistrationConfig | None = None, *,
+             precomputed: dict | None = None) -> RegistrationResult:
+    """Find the Sim(3) that maps model_b into model_a's frame.
+
+    precomputed (for registering many models, multi.py): {"cams_a", "views_a", "cams_b", "views_b"}
+    rendered as this function would (see prepare_views), and optionally "pairs" (rank_pairs' output
+    with this config), so views and features are computed once per model, not once per pair."""
     from .coarse import estimate_coarse
     from .retrieval import rank_pairs
 
@@ -151,17 +163,25 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     _, extent_a, _ = robust_bounds(model_a)
     _, extent_b, _ = robust_bounds(model_b)
     near_a, near_b = 1e-3 * extent_a, 1e-3 * extent_b
-    cams_a = _cameras_for(model_a, cameras_a, config, "A")
-    cams_b = _cameras_for(model_b, cameras_b, config, "B")
-    _log(config, f"rendering {len(cams_a)} + {len(cams_b)} views at {config.match_width} px")
-    with progress_bar(len(cams_a) + len(cams_b), "rendering views", config.progress) as bar:
-        views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a, bar=bar)
-        views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b, bar=bar)
+    if precomputed is not None:
+        cams_a, views_a = precomputed["cams_a"], precomputed["views_a"]
+        cams_b, views_b = precomputed["cams_b"], precomputed["views_b"]
+    else:
+        cams_a = _cameras_for(model_a, cameras_a, config, "A")
+        cams_b = _cameras_for(model_b, cameras_b, config, "B")
+        _log(config, f"rendering {len(cams_a)} + {len(cams_b)} views at {config.match_width} px")
+        with progress_bar(len(cams_a) + len(cams_b), "rendering views", config.progress) as bar:
+            views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a, bar=bar)
+            views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b, bar=bar)
     timings["views"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     _log(config, f"ranking cross-model pairs ({config.retrieval})")
-    pairs = rank_pairs(views_a, views_b, backend=config.retrieval, top_k=config.top_k, **config.retrieval_options)
+    if precomputed is not None and precomputed.get("pairs") is not None:
+        pairs = precomputed["pairs"]
+    else:
+        pairs = rank_pairs(views_a, views_b, backend=config.retrieval, top_k=config.top_k,
+                           **config.retrieval_options)
     timings["retrieval"] = time.perf_counter() - t0
     pair_list = [{"a": int(p.i), "b": int(p.j), "score": float(p.score),
                   "camera_a": cams_a[p.i].name, "camera_b": cams_b[p.j].name} for p in pairs]

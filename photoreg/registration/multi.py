@@ -1,0 +1,235 @@
+"""register_many(): any number of models into the first model's frame.
+
+    views (once per model) -> overlap discovery (retrieval scores of every model pair, on the views
+    rendered once) -> pairwise registration of the promising pairs only (register(), reusing the
+    views and the retrieval pairs) -> pose graph: maximum-confidence spanning tree rooted at model 0,
+    then Sim(3) pose-graph optimisation over every edge (posegraph.py) -> (fusion)
+
+Models that connect to nothing reachable from model 0 are left out (transform None) and reported.
+The cost: rendering and feature extraction grow with the number of models, the cheap discovery
+matching with the number of model pairs, and the expensive part (coarse + photometric refinement)
+with the number of promising (overlapping) pairs only.
+
+Not done here: a joint photometric refinement over all overlaps at once. The final poses come from
+the pose graph over the pairwise photometrically refined edges.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from ..geometry.sim3 import Sim3
+from ..model import GaussianModel
+from .fuse import fuse
+from .pipeline import RegistrationConfig, RegistrationResult, _check_model, prepare_views, register
+from .posegraph import PoseEdge, PoseGraphSolution, solve_pose_graph
+from .views import robust_bounds
+
+
+@dataclass
+class MultiConfig:
+    """Options of the many-model stages (the pairwise ones are RegistrationConfig's)."""
+
+    min_view_matches: float = 16.0  # sift: verified matches of a model pair's best view pair to register it
+    min_similarity: float = 0.6  # dinov2: cosine similarity of the best view pair to register it
+    max_pairs_per_model: int | None = None  # register at most this many best-scoring pairs per model
+    optimize: bool = True  # global pose-graph optimisation (else the spanning tree's poses)
+    sigmas: tuple = (1e-3, 2e-3, 1e-3)  # expected edge error: translation (of extent), rotation (rad), log-scale
+    huber: float = 5.0  # Huber threshold on the whitened edge residual
+    # an edge that still disagrees with the optimised poses by more than this is dropped (a wrong
+    # registration that passed its own confidence test), worst first, and the graph solved again
+    max_edge_rotation_deg: float = 3.0
+    max_edge_scale: float = 0.03
+    max_edge_translation: float = 0.03  # fraction of model 0's extent
+
+
+@dataclass
+class MultiRegistrationResult:
+    transforms: list  # Sim3 | None per model: model k -> model 0's frame (global optimisation)
+    tree_transforms: list  # the same from the spanning tree alone
+    candidates: list  # every model pair: {"i", "j", "score", "registered"}
+    edges: list  # registered pairs: {"i", "j", "success", "confidence", ...}
+    graph: PoseGraphSolution | None
+    timings: dict
+    reasons: dict = field(default_factory=dict)  # model index -> why it was left out
+    pair_results: dict = field(default_factory=dict)  # (i, j) -> RegistrationResult
+
+    @property
+    def left_out(self) -> list[int]:
+        return [k for k, T in enumerate(self.transforms) if T is None]
+
+    @property
+    def n_placed(self) -> int:
+        return sum(T is not None for T in self.transforms)
+
+    @property
+    def success(self) -> bool:
+        return not self.left_out
+
+    def fuse(self, models: list[GaussianModel], mode: str = "concat") -> GaussianModel:
+        """The placed models, in model 0's frame, merged (left-out models are not included)."""
+        keep = [k for k, T in enumerate(self.transforms) if T is not None]
+        return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=mode)
+
+    def to_dict(self, files: list[str] | None = None) -> dict:
+        files = files or [f"model_{k}" for k in range(len(self.transforms))]
+        none = {"matrix": None, "scale": None, "rotation": None, "translation": None}
+        models = []
+        for k, (T, Tt) in enumerate(zip(self.transforms, self.tree_transforms)):
+            entry = {"file": files[k], **(T.to_dict() if T is not None else none), "placed": T is not None}
+            if T is None:
+                entry["reason"] = self.reasons.get(k, "not connected to the first model")
+            else:
+                entry["spanning_tree"] = Tt.to_dict()["matrix"]
+            models.append(entry)
+        g = self.graph
+        graph = {"candidates": self.candidates, "edges": self.edges}
+        if g is not None:
+            graph.update({
+                "spanning_tree": [[g.edges[k].i, g.edges[k].j] for k in g.tree_edges],
+                "component": g.component, "optimized": g.optimized, "iterations": g.iterations,
+                "cost_initial": g.cost_initial, "cost_final": g.cost_final, "loop_closure": g.loop_closure(),
+            })
+        return {"models": models, "success": self.success, "left_out": [files[k] for k in self.left_out],
+                "graph": graph, "timings": self.timings}
+
+
+def _log(config, msg):
+    if config.progress:
+        print(f"[photoreg] {msg}", file=sys.stderr, flush=True)
+
+
+def _promising(candidates: list[dict], retrieval: str, mc: MultiConfig) -> list[dict]:
+    thr = mc.min_view_matches if retrieval == "sift" else mc.min_similarity
+    chosen = [c for c in candidates if c["score"] >= thr]
+    chosen.sort(key=lambda c: (-c["score"], c["i"], c["j"]))
+    if mc.max_pairs_per_model is not None:
+        count: dict[int, int] = {}
+        kept = []
+        for c in chosen:
+            if count.get(c["i"], 0) < mc.max_pairs_per_model or count.get(c["j"], 0) < mc.max_pairs_per_model:
+                kept.append(c)
+                count[c["i"]] = count.get(c["i"], 0) + 1
+                count[c["j"]] = count.get(c["j"], 0) + 1
+        chosen = kept
+    return chosen
+
+
+def _edge_summary(i, j, r: RegistrationResult) -> dict:
+    return {"i": i, "j": j, "success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
+            "transform": r.transform.to_dict()["matrix"] if r.transform is not None else None,
+            "overlap_fraction": float(r.overlap_fraction), "photometric_residual": float(r.photometric_residual),
+            "coarse_inliers": int(r.stages.get("coarse", {}).get("n_inliers", 0)),
+            "time_s": float(r.timings.get("total", math.nan))}
+
+
+def register_many(models: list[GaussianModel], cameras: list | None = None, config: RegistrationConfig | None = None,
+                  multi_config: MultiConfig | None = None) -> MultiRegistrationResult:
+    """Place every model in models[0]'s frame. cameras: None or a list with, per model, its cameras
+    (list[Camera]) or None (viewpoints chosen from the geometry)."""
+    from .retrieval import rank_pairs
+
+    config = config or RegistrationConfig()
+    mc = multi_config or MultiConfig()
+    n = len(models)
+    if n < 2:
+        raise InputError(None, f"need at least two models, got {n}")
+    cameras = list(cameras) if cameras is not None else [None] * n
+    if len(cameras) != n:
+        raise InputError(None, f"got {len(cameras)} camera lists for {n} models")
+    for k, m in enumerate(models):
+        _check_model(m, f"model {k}")
+    timings: dict = {}
+
+    t0 = time.perf_counter()
+    _log(config, f"rendering the views of {n} models")
+    prepared: list[tuple[list[Camera], list]] = [prepare_views(m, c, config) for m, c in zip(models, cameras)]
+    bounds = [robust_bounds(m) for m in models]
+    centres = [b[0].numpy() for b in bounds]
+    extents = [b[1] for b in bounds]
+    timings["views"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _log(config, f"overlap discovery over {n * (n - 1) // 2} model pairs ({config.retrieval})")
+    ranked: dict[tuple[int, int], list] = {}
+    candidates = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            pairs = rank_pairs(prepared[i][1], prepared[j][1], backend=config.retrieval, top_k=config.top_k,
+                               **config.retrieval_options)
+            ranked[(i, j)] = pairs
+            candidates.append({"i": i, "j": j, "score": float(pairs[0].score) if pairs else 0.0,
+                               "top_scores": [float(p.score) for p in pairs], "registered": False})
+    timings["discovery"] = time.perf_counter() - t0
+
+    chosen = _promising(candidates, config.retrieval, mc)
+    _log(config, "promising pairs: " + (", ".join(f"{c['i']}-{c['j']} ({c['score']:.0f})" for c in chosen) or "none"))
+    t0 = time.perf_counter()
+    edges, pose_edges, pair_results = [], [], {}
+    for c in chosen:
+        i, j = c["i"], c["j"]
+        c["registered"] = True
+        _log(config, f"registering model {j} into model {i}")
+        pre = {"cams_a": prepared[i][0], "views_a": prepared[i][1], "cams_b": prepared[j][0],
+               "views_b": prepared[j][1], "pairs": ranked[(i, j)]}
+        r = register(models[i], models[j], config=config, precomputed=pre)
+        pair_results[(i, j)] = r
+        edges.append(_edge_summary(i, j, r))
+        _log(config, f"  {j} -> {i}: {'ok' if r.success else 'failed'}, confidence {r.confidence:.2f} ({r.reason})")
+        if r.success and r.transform is not None:
+            pose_edges.append(PoseEdge(i, j, r.transform.detach(), float(r.confidence), {"edge": len(edges) - 1}))
+    timings["pairs"] = time.perf_counter() - t0
+    timings["n_pairs_registered"] = len(chosen)
+
+    t0 = time.perf_counter()
+    dropped: list[int] = []
+    while True:
+        sol = solve_pose_graph(n, pose_edges, centres, extents, optimize=mc.optimize, sigmas=tuple(mc.sigmas),
+                               huber=mc.huber)
+        bad = _worst_inconsistent(sol, mc)
+        if bad is None:
+            break
+        edge_idx = pose_edges[bad].info["edge"]
+        edges[edge_idx]["dropped"] = "inconsistent with the other edges after global optimisation"
+        _log(config, f"dropping edge {pose_edges[bad].i}-{pose_edges[bad].j}: inconsistent with the others")
+        dropped.append(edge_idx)
+        pose_edges = [e for k, e in enumerate(pose_edges) if k != bad]
+    timings["pose_graph"] = time.perf_counter() - t0
+    timings["total"] = sum(v for k, v in timings.items() if k != "n_pairs_registered")
+
+    for pe, et, eg in zip(pose_edges, sol.errors_tree, sol.errors_global):
+        e = edges[pe.info["edge"]]
+        e["in_spanning_tree"] = any(sol.edges[k] is pe for k in sol.tree_edges)
+        e["residual_tree"] = et
+        e["residual_global"] = eg
+    reasons = {}
+    for k in sol.left_out:
+        tried = [e for e in edges if k in (e["i"], e["j"])]
+        if not tried:
+            reasons[k] = "no overlap found with any other model (retrieval found no matching views)"
+        elif not any(e["success"] for e in tried):
+            reasons[k] = "every registration with it failed: " + "; ".join(
+                f"with model {e['j'] if e['i'] == k else e['i']}: {e['reason']}" for e in tried)
+        else:
+            reasons[k] = "registered only to models that are not connected to the first model"
+    return MultiRegistrationResult(transforms=sol.poses, tree_transforms=sol.tree_poses, candidates=candidates,
+                                   edges=edges, graph=sol, timings=timings, reasons=reasons, pair_results=pair_results)
+
+
+def _worst_inconsistent(sol: PoseGraphSolution, mc: MultiConfig) -> int | None:
+    worst, worst_k = 1.0, None
+    for k, (e, err) in enumerate(zip(sol.edges, sol.errors_global)):
+        if not (e.i in sol.component and e.j in sol.component):
+            continue
+        ratio = max(err["rotation_deg"] / mc.max_edge_rotation_deg, err["scale_rel"] / mc.max_edge_scale,
+                    err["translation_frac"] / mc.max_edge_translation)
+        if ratio > worst:
+            worst, worst_k = ratio, k
+    return worst_k

@@ -1,0 +1,148 @@
+"""Many models: the demo's N-model generator, `photoreg register M1 ... Mn` end to end (coarse only, small
+scenes: accuracy with refinement is measured by benchmarks/multi.py), an unrelated model left out with
+exit status 4, --cameras MODEL=FILE, and `photoreg demo --models N`."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import photoreg
+from photoreg.cli import main
+from photoreg.demo.multi import layout_arcs, make_demo_models
+from photoreg.errors import InputError
+from photoreg.eval.metrics import transform_errors
+from photoreg.geometry.sim3 import Sim3
+from photoreg.io import load_model, save_model, write_cameras_json
+from photoreg.registration import multi_commands
+from photoreg.registration.multi_commands import parse_camera_map
+
+
+def test_layouts_leave_some_pairs_without_overlap():
+    d = make_demo_models(4, "ring", seed=3, n_gaussians=15_000, n_views=8)
+    ov = np.array(d["overlap"])
+    for k in range(4):
+        assert ov[k, (k + 1) % 4] > 0.15  # neighbours overlap
+    assert ov[0, 2] < 0.05 and ov[1, 3] < 0.08  # opposite models (almost) do not
+    assert len(layout_arcs(5, "chain")) == 5
+    arcs = layout_arcs(5, "chain")
+    assert arcs[-1][0] + arcs[-1][1] < 2 * np.pi - np.radians(40)  # the chain does not close
+    assert d["truths"][0].matrix().allclose(Sim3.identity().matrix())
+    # cameras are in each model's own frame: model k's truth maps them back into model 0's frame
+    c = d["cameras"][1][0]
+    world = d["truths"][1].apply_to_camera(c)
+    assert abs(float(world.center[2]) - 1.5) < 0.3  # camera height of the demo room
+    with pytest.raises(ValueError):
+        layout_arcs(3, "star")
+
+
+def test_camera_map():
+    models = ["dir/a.ply", "dir/b.ply", "c.ply"]
+    assert parse_camera_map(["dir/a.ply=x.json", "b.ply=y.json", "c=z.json"], models) == ["x.json", "y.json", "z.json"]
+    assert parse_camera_map(None, models) == [None, None, None]
+    with pytest.raises(InputError, match="expected MODEL=FILE"):
+        parse_camera_map(["d.ply=x.json"], models)
+    with pytest.raises(InputError, match="twice"):
+        parse_camera_map(["a.ply=x.json", "dir/a.ply=y.json"], models)
+    with pytest.raises(InputError, match="several"):
+        parse_camera_map(["a.ply=x.json"], ["p/a.ply", "q/a.ply"])
+
+
+def test_two_models_with_camera_map_take_the_two_model_path(monkeypatch, tmp_path):
+    seen = {}
+
+    def fake(args):
+        seen.update(a=args.cameras_a, b=args.cameras_b, cameras=args.cameras)
+        return 0
+
+    monkeypatch.setattr("photoreg.registration.commands.cmd_register", fake)
+
+    class Args:
+        models = ["m/a.ply", "m/b.ply"]
+        cameras = ["b.ply=cb.json"]
+        cameras_a = "ca.json"
+        cameras_b = None
+
+    assert multi_commands.cmd_register_many(Args()) == 0
+    assert seen == {"a": "ca.json", "b": "cb.json", "cameras": None}
+
+
+def test_register_needs_two_models(tmp_path, capsys):
+    d = make_demo_models(2, "chain", seed=0, n_gaussians=5_000, n_views=4)
+    p = tmp_path / "a.ply"
+    save_model(d["models"][0], p)
+    assert main(["register", str(p), "-o", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "at least two models" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def chain_run(tmp_path_factory):
+    """Three models in a chain plus one of an unrelated room, through the CLI (coarse only)."""
+    tmp = tmp_path_factory.mktemp("multi")
+    d = make_demo_models(3, "chain", seed=1, n_gaussians=20_000, n_views=12, unrelated=1)
+    paths, args = [], []
+    for k, (m, cams) in enumerate(zip(d["models"], d["cameras"])):
+        p, c = tmp / f"m{k}.ply", tmp / f"cams{k}.json"
+        save_model(m, p)
+        write_cameras_json(cams, c)
+        paths.append(str(p))
+        args += ["--cameras", f"m{k}.ply={c}"]
+    out = tmp / "out"
+    code = main(["register", *paths, *args, "-o", str(out), "--quiet", "--no-refine"])
+    return d, out, code
+
+
+def test_cli_many_models_places_related_and_leaves_out_unrelated(chain_run, capsys):
+    d, out, code = chain_run
+    assert code == 4  # one model left out
+    doc = json.loads((out / "registration.json").read_text())
+    assert [m["file"] for m in doc["models"]] == ["m0.ply", "m1.ply", "m2.ply", "m3.ply"]
+    np.testing.assert_allclose(doc["models"][0]["matrix"], np.eye(4))
+    extent = float(d["meta"]["extent"])
+    for k in (1, 2):
+        entry = doc["models"][k]
+        assert entry["placed"]
+        T = Sim3.from_matrix(entry["matrix"])
+        assert abs(entry["scale"] - float(T.scale)) < 1e-9
+        err = transform_errors(T, d["truths"][k], d["models"][k].means, extent)
+        assert err["rotation_deg"] < 1.0 and err["translation_frac"] < 0.01 and err["scale_rel"] < 0.01, err
+    assert doc["models"][3]["placed"] is False and doc["models"][3]["matrix"] is None
+    assert "no overlap" in doc["models"][3]["reason"] or "failed" in doc["models"][3]["reason"]
+    assert doc["left_out"] == ["m3.ply"] and doc["success"] is False
+    g = doc["graph"]
+    assert len(g["candidates"]) == 6  # every model pair was scored...
+    assert 2 <= len(g["edges"]) <= 3  # ...but only overlapping ones were registered
+    assert all(e["success"] for e in g["edges"])
+    assert {(e["i"], e["j"]) for e in g["edges"]} >= {(0, 1), (1, 2)}
+    for e in g["edges"]:
+        assert {"confidence", "residual_tree", "residual_global", "transform"} <= set(e)
+    assert g["component"] == [0, 1, 2]
+    fused = load_model(out / "fused.ply")
+    assert len(fused) == sum(len(d["models"][k]) for k in range(3))
+
+
+def test_api_register_many_matches_the_graph(chain_run):
+    d, out, _ = chain_run
+    # the Python API on the two related neighbours only (views and pairs computed once)
+    r = photoreg.register_many(d["models"][:2], d["cameras"][:2],
+                               config=photoreg.RegistrationConfig(refine=False, progress=False))
+    assert r.success and r.n_placed == 2 and not r.left_out
+    assert len(r.edges) == 1 and r.graph.loop_closure()["n_loops"] == 0
+    doc = json.loads((out / "registration.json").read_text())
+    np.testing.assert_allclose(r.transforms[1].matrix().numpy(), doc["models"][1]["matrix"], rtol=1e-6, atol=1e-6)
+    assert len(r.fuse(d["models"][:2])) == len(d["models"][0]) + len(d["models"][1])
+
+
+def test_cli_demo_models(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code = main(["demo", "--models", "3", "--layout", "chain", "-o", str(out), "--seed", "2", "--quiet",
+                 "--gaussians", "15000", "--no-refine"])
+    assert code == 0, capsys.readouterr().err
+    doc = json.loads((out / "registration.json").read_text())
+    assert len(doc["models"]) == 3 and all(m["placed"] for m in doc["models"])
+    assert doc["demo"]["layout"] == "chain" and len(doc["demo"]["overlap_iou"]) == 3
+    for e in doc["demo"]["errors"]["models"][1:]:
+        assert e["final"]["rotation_deg"] < 1.0 and e["final"]["scale_rel"] < 0.01
+    for name in ("fused.ply", "model_00.ply", "model_02.ply", "cameras_01.json"):
+        assert (Path(out) / name).exists()
