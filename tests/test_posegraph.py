@@ -149,3 +149,17 @@ def test_normalisation_makes_weights_independent_of_model_scale():
     for k in (1, 3):
         np.testing.assert_allclose(pg.to_matrix(sol2.poses[k]), pg.to_matrix(sol.poses[k]), atol=1e-7)
     np.testing.assert_allclose(pg.to_matrix(sol2.poses[2] @ S), pg.to_matrix(sol.poses[2]), atol=1e-6)
+
+
+def test_a_wrong_edge_is_dropped_and_the_rest_agree():
+    from photoreg.registration.multi import solve_consistent
+
+    rng = np.random.default_rng(6)
+    truth, edges = _ring_problem(rng, 5, (0.1, 0.001, 0.001), extra_chords=[(0, 2), (1, 3)])
+    wrong = 2  # edge 2-3 is off by 10 degrees (a registration that passed its own test)
+    bad = Sim3.from_params(0.0, torch.tensor([0.0, 0.0, math.radians(10.0)]), torch.zeros(3))
+    edges[wrong] = pg.PoseEdge(2, 3, edges[wrong].transform @ bad, confidence=1.0)
+    sol, dropped = solve_consistent(5, edges, None, None)
+    assert [(e.i, e.j) for e in dropped] == [(2, 3)]
+    assert sol.component == list(range(5))
+    assert _pose_errors(sol.poses, truth)[:, 0].max() < 0.3

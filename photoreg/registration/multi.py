@@ -189,18 +189,11 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
     timings["n_pairs_registered"] = len(chosen)
 
     t0 = time.perf_counter()
-    dropped: list[int] = []
-    while True:
-        sol = solve_pose_graph(n, pose_edges, centres, extents, optimize=mc.optimize, sigmas=tuple(mc.sigmas),
-                               huber=mc.huber)
-        bad = _worst_inconsistent(sol, mc)
-        if bad is None:
-            break
-        edge_idx = pose_edges[bad].info["edge"]
-        edges[edge_idx]["dropped"] = "inconsistent with the other edges after global optimisation"
-        _log(config, f"dropping edge {pose_edges[bad].i}-{pose_edges[bad].j}: inconsistent with the others")
-        dropped.append(edge_idx)
-        pose_edges = [e for k, e in enumerate(pose_edges) if k != bad]
+    sol, dropped = solve_consistent(n, pose_edges, centres, extents, mc)
+    for pe in dropped:
+        edges[pe.info["edge"]]["dropped"] = "inconsistent with the other edges after global optimisation"
+        _log(config, f"dropped edge {pe.i}-{pe.j}: inconsistent with the others")
+    pose_edges = sol.edges
     timings["pose_graph"] = time.perf_counter() - t0
     timings["total"] = sum(v for k, v in timings.items() if k != "n_pairs_registered")
 
@@ -221,6 +214,22 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
             reasons[k] = "registered only to models that are not connected to the first model"
     return MultiRegistrationResult(transforms=sol.poses, tree_transforms=sol.tree_poses, candidates=candidates,
                                    edges=edges, graph=sol, timings=timings, reasons=reasons, pair_results=pair_results)
+
+
+def solve_consistent(n: int, pose_edges: list[PoseEdge], centres, extents, mc: MultiConfig | None = None
+                     ) -> tuple[PoseGraphSolution, list[PoseEdge]]:
+    """solve_pose_graph, dropping the edge that disagrees most with the optimised poses (beyond
+    mc.max_edge_*) and solving again until every remaining edge agrees. Returns (solution, dropped)."""
+    mc = mc or MultiConfig()
+    dropped: list[PoseEdge] = []
+    while True:
+        sol = solve_pose_graph(n, pose_edges, centres, extents, optimize=mc.optimize, sigmas=tuple(mc.sigmas),
+                               huber=mc.huber)
+        bad = _worst_inconsistent(sol, mc)
+        if bad is None:
+            return sol, dropped
+        dropped.append(pose_edges[bad])
+        pose_edges = [e for k, e in enumerate(pose_edges) if k != bad]
 
 
 def _worst_inconsistent(sol: PoseGraphSolution, mc: MultiConfig) -> int | None:
