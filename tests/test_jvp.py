@@ -64,3 +64,21 @@ def test_tangents_match_finite_differences_and_early_stop():
     # thresholds (1/255, 0.99, the stop) make a few pixels jump; everywhere else the two agree
     close = np.abs(fd - d_rgb[0]) < 1e-5 * (1 + np.abs(fd))
     assert close.mean() > 0.97
+
+
+def test_pixel_mask_computes_the_same_pixels_and_skips_the_rest():
+    means2d, conics, colors, opac, depths, radii, w, h = _scene(n=60, seed=5)
+    g = np.random.default_rng(6)
+    tangents = [g.standard_normal((2, *x.shape)) for x in (means2d, conics, colors, depths)]
+    tangents[1] *= 0.01
+    args = (means2d.numpy(), conics.numpy(), colors.numpy(), opac.numpy(), depths.numpy(), radii.numpy(), w, h,
+            *tangents)
+    (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(*args)
+    mask = g.random((h, w)) < 0.4
+    (rgb_m, dacc_m, alpha_m), (d_rgb_m, d_dacc_m, d_alpha_m) = composite_jvp(*args, pixel_mask=mask)
+    assert alpha[mask].min() < 0.9 < alpha[mask].max()  # the scene has both sparse and covered pixels
+    for full, part in ((rgb, rgb_m), (dacc, dacc_m), (alpha, alpha_m)):
+        np.testing.assert_array_equal(full[mask], part[mask])
+    for full, part in ((d_rgb, d_rgb_m), (d_dacc, d_dacc_m), (d_alpha, d_alpha_m)):
+        np.testing.assert_array_equal(full[:, mask], part[:, mask])
+    assert np.all(alpha_m[~mask] == 0) and np.all(d_rgb_m[:, ~mask] == 0)

@@ -71,11 +71,16 @@ class _Level:
         self.cams, self.pivot, self.extent, self.backend, self.near = cameras, pivot, extent, backend, near
         self.depth_weight = depth_weight
         a_sub = _relevant(model_a, cameras, near)
-        self.b = _relevant(model_b.detach(), cameras, near).to(dtype=torch.float64)
-        self.cov = covariances(self.b.quats, self.b.log_scales)
-        self.opac = torch.sigmoid(self.b.opacity_logits)
+        b = model_b.detach().to(dtype=torch.float64)
+        # per camera, once per level: the Gaussians of B it can see with a wide margin (the camera
+        # moves little within a level), with their covariances; every iteration reuses them
+        self.views = []
+        for cam in cameras:
+            sub = b.subset(frustum_cull(b.means, cam, near, margin=0.3))
+            self.views.append((sub, covariances(sub.quats, sub.log_scales), torch.sigmoid(sub.opacity_logits)))
         with torch.no_grad():
             self.targets = [render(a_sub, c, backend=backend, near=near) for c in cameras]
+        self.target_np = [(t.rgb.numpy(), t.depth.numpy()) for t in self.targets]
         out = self.render_all(np.zeros(7))
         alpha = [o[2] for o in out]
         self.masks = [((t.alpha > 0.5) & (torch.as_tensor(ab) > 0.5)).numpy() for t, ab in zip(self.targets, alpha)]
@@ -95,26 +100,27 @@ class _Level:
         out = []
         s = math.exp(float(theta[0]))
         with torch.no_grad():
-            for cam in self.cams:
-                r = render(self.b, self.camera_at(theta, cam), backend=self.backend, near=self.near)
+            for cam, (sub, _, _) in zip(self.cams, self.views):
+                r = render(sub, self.camera_at(theta, cam), backend=self.backend, near=self.near)
                 out.append((r.rgb.numpy(), r.depth.numpy() * s, r.alpha.numpy()))
         return out
 
     def _residual_view(self, rgb, depth, tgt, mask, dmask):
-        r = [(rgb - tgt.rgb.numpy())[mask].reshape(-1)]
+        t_rgb, t_depth = tgt
+        r = [(rgb - t_rgb)[mask].reshape(-1)]
         if self.depth_weight > 0:
-            da = tgt.depth.numpy()[dmask]
+            da = t_depth[dmask]
             r.append(self.depth_weight * (depth[dmask] / da - 1.0))
         return np.concatenate(r)
 
     def residual(self, out) -> np.ndarray:
         return np.concatenate([self._residual_view(rgb, dep, t, m, dm) for (rgb, dep, _), t, m, dm
-                               in zip(out, self.targets, self.masks, self.dmasks)])
+                               in zip(out, self.target_np, self.masks, self.dmasks)])
 
     def loss(self, out) -> float:
         """Mean absolute colour residual over the overlap (the reported photometric loss)."""
-        return float(np.concatenate([np.abs(rgb - t.rgb.numpy())[m].reshape(-1)
-                                     for (rgb, _, _), t, m in zip(out, self.targets, self.masks)]).mean())
+        return float(np.concatenate([np.abs(rgb - t_rgb)[m].reshape(-1)
+                                     for (rgb, _, _), (t_rgb, _), m in zip(out, self.target_np, self.masks)]).mean())
 
     def objective(self, out) -> float:
         return float(np.abs(self.residual(out)).sum())
@@ -123,49 +129,53 @@ class _Level:
         """Residuals over the masks and their exact Jacobian (forward-mode through the compositor)."""
         th = torch.as_tensor(theta, dtype=torch.float64)
         res, jac = [], []
-        for cam, tgt, mask, dmask in zip(self.cams, self.targets, self.masks, self.dmasks):
-            idx = frustum_cull(self.b.means, self.camera_at(theta, cam), self.near)
-            means, cov, sh = self.b.means[idx], self.cov[idx], self.b.sh[idx]
+        for cam, (sub, cov, opac), tgt, mask, dmask in zip(self.cams, self.views, self.target_np, self.masks,
+                                                           self.dmasks):
+            idx = frustum_cull(sub.means, self.camera_at(theta, cam), self.near)
+            means, cov, sh, opac = sub.means[idx], cov[idx], sub.sh[idx], opac[idx]
 
             def project_at(x):
                 R, t = _pose_seeing(delta_sim3(x, self.pivot, self.extent), cam)
                 m2, con, col, z, radii = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
-                return m2, con, col, z * torch.exp(x[0]), radii  # depth in A's units
+                return m2.numpy(), con.numpy(), col.numpy(), (z * torch.exp(x[0])).numpy(), radii.numpy()
 
             with torch.no_grad():
-                m2, con, col, z, radii = project_at(th)
-                # tangents of the projected Gaussians by central differences: the projection is smooth
-                # (footprints and thresholds live in the compositor), and this is ~5x cheaper than vmap
-                tangents = [[], [], [], []]
+                base = project_at(th)
+                # tangents of the projected Gaussians by forward differences in float64: the projection
+                # is smooth (footprints and thresholds live in the compositor), the step's truncation
+                # error is ~1e-6 relative, and 7 projections cost far less than forward-mode autodiff
+                tangents = [np.empty((7,) + b.shape) for b in base[:4]]
                 for k in range(7):
                     e = torch.zeros(7, dtype=torch.float64)
                     e[k] = _FD_STEP
-                    plus, minus = project_at(th + e), project_at(th - e)
+                    plus = project_at(th + e)
                     for q in range(4):
-                        tangents[q].append((plus[q] - minus[q]) / (2 * _FD_STEP))
-                tangents = [torch.stack(tg, dim=-1) for tg in tangents]
-            lead = lambda x: np.moveaxis(x.detach().numpy(), -1, 0)  # noqa: E731  (..., 7) -> (7, ...)
+                        np.subtract(plus[q], base[q], out=tangents[q][k])
+                        tangents[q][k] /= _FD_STEP
+            m2, con, col, z, radii = base
             (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(
-                m2.numpy(), con.numpy(), col.numpy(), self.opac[idx].numpy(), z.numpy(), radii.numpy(),
-                cam.width, cam.height, *(lead(x) for x in tangents))
+                m2, con, col, opac.numpy(), z, radii, cam.width, cam.height, *tangents, pixel_mask=mask)
             safe = np.maximum(alpha, 1e-6)
             depth = dacc / safe
             res.append(self._residual_view(rgb, depth, tgt, mask, dmask))
             jac_view = [np.moveaxis(d_rgb, 0, -1)[mask].reshape(-1, 7)]
             if self.depth_weight > 0:
                 d_depth = (d_dacc - depth[None] * d_alpha) / safe[None]  # (7, H, W)
-                jac_view.append(self.depth_weight * np.moveaxis(d_depth, 0, -1)[dmask] / tgt.depth.numpy()[dmask][:, None])
+                jac_view.append(self.depth_weight * np.moveaxis(d_depth, 0, -1)[dmask] / tgt[1][dmask][:, None])
             jac.append(np.concatenate(jac_view))
         return np.concatenate(res), np.concatenate(jac)
 
 
 def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
-           backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, progress=None) -> RefineResult:
+           backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
+           progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
-    best parameters seen are kept, and a level ends when a step no longer lowers the objective.
+    best parameters seen are kept, and a level ends when a step no longer lowers the objective or
+    every component of the proposed step is below `step_tol` (radians, log-scale and fractions of
+    `extent`: 5e-5 is 0.003 deg, below what the renders resolve).
     The residual is the colour difference plus, with weight `depth_weight`, the relative
     difference of rendered depths: images alone barely constrain scale when the cameras are close
     together (scaling about a camera centre leaves its image unchanged); depth does."""
@@ -190,9 +200,12 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
             w = 1.0 / np.maximum(np.abs(r), 0.01)  # IRLS: weighted least squares -> L1
             H = (J.T * w) @ J
             g = (J.T * w) @ r
-            accepted = False
-            for _ in range(5):
+            accepted = converged = False
+            for _ in range(3):
                 step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                if np.abs(step).max() < step_tol:  # below what the images can resolve: this level is done
+                    converged = True
+                    break
                 cand = theta + step
                 out = level.render_all(cand)
                 objective_c = level.objective(out)
@@ -201,11 +214,11 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                     theta, objective, loss, accepted = cand, objective_c, level.loss(out), True
                     lam = max(lam / 4, 1e-7)
                     break
-                lam *= 8
+                lam *= 10
             history.append((width, it, loss))
             if progress is not None:
                 progress(width, it, loss)
-            if not accepted or gain < 1e-5 * objective:
+            if converged or not accepted or gain < 1e-5 * objective:
                 break
         T_cur = (delta_sim3(theta, pivot, extent) @ T_cur).detach()
     final = history[-1][2] if history else math.nan

@@ -24,8 +24,10 @@ T_EPS = 1e-4
 
 @njit(parallel=True, cache=True)
 def _jvp_kernel(means, conics, colors, opac, depths, dmeans, dconics, dcolors, ddepths,
-                offsets, ids, width, height, tiles_x, tiles_y, tile, out, dout):
+                offsets, ids, width, height, tiles_x, tiles_y, tile, pixel_mask, out, dout):
     """out (H, W, 5): r g b depth_acc T_final;  dout (P, H, W, 5): their tangents.
+
+    Pixels where pixel_mask is False are skipped (left at C = 0, T = 1).
 
     Per tile, Gaussians are visited front to back and each touches only the pixels of its
     alpha >= 1/255 ellipse's bounding box; per-pixel state lives in tile-sized arrays."""
@@ -39,6 +41,9 @@ def _jvp_kernel(means, conics, colors, opac, depths, dmeans, dconics, dcolors, d
         npix = (i1 - i0) * tw
         T = np.ones(npix)
         done = np.zeros(npix, np.bool_)
+        for i in range(i0, i1):
+            for j in range(j0, j1):
+                done[(i - i0) * tw + (j - j0)] = not pixel_mask[i, j]
         C = np.zeros((npix, 4))
         dT = np.zeros((npix, P))
         dC = np.zeros((npix, P, 4))
@@ -113,8 +118,11 @@ def _jvp_kernel(means, conics, colors, opac, depths, dmeans, dconics, dcolors, d
 
 
 def composite_jvp(means2d, conics, colors, opacities, depths, radii, width, height,
-                  d_means2d, d_conics, d_colors, d_depths, background=None):
+                  d_means2d, d_conics, d_colors, d_depths, background=None, pixel_mask=None):
     """Composite (numpy float64 inputs) and push P tangents through.
+
+    pixel_mask (H, W) bool: compute only these pixels (the rest read C = 0, alpha = 0), for
+    callers that use a subset of the image: the work is per pixel, so it shrinks with the mask.
 
     d_* have a leading axis P (directions). Opacities are taken as fixed (a Sim(3) does not change
     them). Returns (rgb, depth_acc, alpha) and their tangents (P, ...), all numpy."""
@@ -125,10 +133,16 @@ def composite_jvp(means2d, conics, colors, opacities, depths, radii, width, heig
                                  depths=torch.from_numpy(depths))
     tiles_x, tiles_y = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
     P = d_means2d.shape[0]
+    if pixel_mask is None:
+        pixel_mask = np.ones((height, width), np.bool_)
+    else:
+        pixel_mask = np.ascontiguousarray(pixel_mask, dtype=np.bool_)
+        if pixel_mask.shape != (height, width):
+            raise ValueError(f"pixel_mask has shape {pixel_mask.shape}, expected {(height, width)}")
     out = np.zeros((height, width, 5))
     dout = np.zeros((P, height, width, 5))
     _jvp_kernel(means2d, conics, colors, opacities, depths, d_means2d, d_conics, d_colors, d_depths,
-                offsets.numpy(), ids.numpy(), width, height, tiles_x, tiles_y, TILE, out, dout)
+                offsets.numpy(), ids.numpy(), width, height, tiles_x, tiles_y, TILE, pixel_mask, out, dout)
     bg = np.zeros(3) if background is None else np.asarray(background, dtype=np.float64)
     T, dT = out[..., 4], dout[..., 4]
     rgb = out[..., :3] + T[..., None] * bg
