@@ -49,6 +49,42 @@ def run_one(n, layout, seed, unrelated):
     }
 
 
+def resolve_row(row):
+    """Solve the pose-graph stage again, with the current code, from the row's recorded pairwise
+    registrations (they do not depend on the pose-graph stage: discovery and register() come first).
+    Replaces the errors and the loop closure; keeps the originals under 'as_run'."""
+    from photoreg.demo.multi import make_demo_models
+    from photoreg.eval.metrics import transform_errors
+    from photoreg.geometry.sim3 import Sim3
+    from photoreg.registration.multi import edge_weight, solve_consistent
+    from photoreg.registration.posegraph import PoseEdge
+    from photoreg.registration.views import robust_bounds
+
+    d = make_demo_models(row["n_models"], row["layout"], row["seed"], unrelated=row["unrelated"])
+    n = len(d["models"])
+    extent = float(d["meta"]["extent"])
+    bounds = [robust_bounds(m) for m in d["models"]]
+    pe = [PoseEdge(e["i"], e["j"], Sim3.from_matrix(e["transform"]), edge_weight(e), {"k": k})
+          for k, e in enumerate(row["edges"]) if e["success"]]
+    sol, dropped = solve_consistent(n, pe, [b[0].numpy() for b in bounds], [b[1] for b in bounds])
+    errors = []
+    for k, (m, truth) in enumerate(zip(d["models"], d["truths"])):
+        e = {"model": k, "placed": sol.poses[k] is not None, "related": truth is not None}
+        if truth is not None and k > 0:
+            for name, T in (("final", sol.poses[k]), ("tree", sol.tree_poses[k])):
+                if T is not None:
+                    e[name] = transform_errors(T, truth, m.means, extent)
+        errors.append(e)
+    if "as_run" not in row:
+        row["as_run"] = {"errors": row["errors"], "loop_closure": row["loop_closure"], "left_out": row["left_out"]}
+    row.update(errors=errors, loop_closure=sol.loop_closure(), left_out=sol.left_out,
+               related_left_out=[k for k in sol.left_out if d["truths"][k] is not None],
+               unrelated_left_out=[k for k in range(row["n_models"], n) if k in sol.left_out],
+               resolved=True, dropped_edges=[[e.i, e.j] for e in dropped],
+               spanning_tree=[[sol.edges[k].i, sol.edges[k].j] for k in sol.tree_edges])
+    return row
+
+
 def _within(e):
     return all(e[k] < v for k, v in TARGETS.items())
 
@@ -132,6 +168,9 @@ def report(rows, path_md, meta):
                      f"{t['total']:.1f} | {t['pairs'] / max(r['n_pairs_registered'], 1):.1f} | {r['load_before'][0]:.1f} |")
         L += ["", "Discovery (SIFT retrieval on the views rendered once per model) is done for every model pair; "
               "the expensive stages (coarse + photometric refinement) run only for the pairs registered.", ""]
+    if meta.get("resolved_note"):
+        L += ["## Note", "", f"- {meta['resolved_note']}. The as-run values (edge weight = registration "
+              "confidence only) are kept in the JSON under `as_run`.", ""]
     missing = meta.get("missing")
     if missing:
         L += ["## Not run", "", *[f"- {m}" for m in missing], ""]
@@ -144,6 +183,8 @@ def main():
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "multi"))
     ap.add_argument("--only", default="accuracy,timing")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--resolve", action="store_true",
+                    help="re-solve the pose-graph stage of every recorded row with the current code, then report")
     args = ap.parse_args()
     jpath, mpath = Path(args.out + ".json"), Path(args.out + ".md")
     import numba
@@ -159,8 +200,16 @@ def main():
                         f"numpy {numpy.__version__}, photoreg {photoreg.__version__}"}
     doc = json.loads(jpath.read_text()) if jpath.exists() else {"rows": []}
     rows = doc["rows"]
+    if args.resolve:
+        for r in rows:
+            resolve_row(r)
+        doc["resolved_note"] = ("pose-graph stage re-solved with the current code from the recorded pairwise "
+                                "registrations (python benchmarks/multi.py --resolve)")
+        jpath.write_text(json.dumps(doc, indent=1, default=float))
+        args.report_only = True
     if args.report_only:
-        report(rows, mpath, {**doc.get("meta", meta), "missing": doc.get("missing")})
+        report(rows, mpath, {**doc.get("meta", meta), "missing": doc.get("missing"),
+                             "resolved_note": doc.get("resolved_note")})
         return
     seeds = [int(s) for s in args.seeds.split(",")]
     plan = []

@@ -122,6 +122,16 @@ def _promising(candidates: list[dict], retrieval: str, mc: MultiConfig) -> list[
     return chosen
 
 
+def edge_weight(edge: dict) -> float:
+    """An edge's weight in the spanning tree (maximum weight) and the pose graph: the registration's
+    confidence x overlap_fraction^2 x min(1, coarse inliers / 150). The confidence saturates at 1 for
+    most pairs that register; pairs that overlap less (fewer pixels compared photometrically, fewer
+    keypoint inliers) give measurably less accurate transforms on the demo (benchmarks/results/multi.md),
+    so they should neither be chosen for the tree over a better edge nor pull the optimum as hard."""
+    return float(edge["confidence"] * min(1.0, max(edge["overlap_fraction"], 0.0)) ** 2
+                 * min(1.0, edge["coarse_inliers"] / 150.0))
+
+
 def _edge_summary(i, j, r: RegistrationResult) -> dict:
     return {"i": i, "j": j, "success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
             "transform": r.transform.to_dict()["matrix"] if r.transform is not None else None,
@@ -183,8 +193,9 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
         pair_results[(i, j)] = r
         edges.append(_edge_summary(i, j, r))
         _log(config, f"  {j} -> {i}: {'ok' if r.success else 'failed'}, confidence {r.confidence:.2f} ({r.reason})")
+        edges[-1]["weight"] = edge_weight(edges[-1])
         if r.success and r.transform is not None:
-            pose_edges.append(PoseEdge(i, j, r.transform.detach(), float(r.confidence), {"edge": len(edges) - 1}))
+            pose_edges.append(PoseEdge(i, j, r.transform.detach(), edges[-1]["weight"], {"edge": len(edges) - 1}))
     timings["pairs"] = time.perf_counter() - t0
     timings["n_pairs_registered"] = len(chosen)
 

@@ -1,7 +1,8 @@
 """A Sim(3) pose graph: many models, pairwise similarity transforms between some of them, one
 consistent placement of every model in the first model's frame.
 
-    edges: PoseEdge(i, j, T, confidence), T maps model j's coordinates into model i's frame
+    edges: PoseEdge(i, j, T, confidence), T maps model j's coordinates into model i's frame,
+    confidence is the edge's weight (multi.edge_weight)
     solve_pose_graph(n, edges, centres, extents) -> PoseGraphSolution
 
 1. Maximum-confidence spanning tree (Kruskal) of the component that holds the root (model 0);
