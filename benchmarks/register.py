@@ -58,7 +58,45 @@ VARIANTS = {
     "widths_64_128_iters_5": {"refine_widths": (64, 128), "refine_iters": 5},
     "widths_64_128_views_6": {"refine_widths": (64, 128), "refine_views": 6},
     "jvp_numba_binning": {"_patch": "jvp_numba_binning"},
+    "previous_refinement": {"_patch": "previous_refinement"},
 }
+# the refinement as it was before the profile-driven changes (git show of this file at that commit)
+PREVIOUS_REFINEMENT = "135a3df"
+
+
+PROFILE_NOTES = [
+    f"The cProfile of the 100k default at commit {PREVIOUS_REFINEMENT} (78.9 s wall, 105 CPU-s) put 93 % of the "
+    "time in refinement, and in it:",
+    "",
+    "- 15 projections per view and LM iteration for central-difference pose tangents (4050 calls, 18 s): now "
+    "forward differences in float64, 8 per view (the truncation error, ~1e-6 relative, is far below what LM needs).",
+    "- gathering B's Gaussians (means, covariances, degree-3 SH) for every view at every iteration, then "
+    "`torch.stack` + `moveaxis` + `ascontiguousarray` copies of the tangents (~18 s of interpreter-level time): "
+    "now each level culls B once per camera with a wide margin and reuses that subset (and its covariances) "
+    "across iterations; tangents are written straight into contiguous (7, N, ...) arrays.",
+    "- the forward-mode compositor computing every pixel although only pixels both models cover enter the "
+    "residual: it now takes the mask and skips the rest (`composite_jvp(..., pixel_mask=)`, tested equal on "
+    "the masked pixels).",
+    "- five damped retries with x8 damping at the end of each level, when the Gauss-Newton step was already "
+    "below what the renders resolve (objective noise): a level now stops when every step component is below "
+    "5e-5 (0.003 deg, 0.005 % of the extent, 0.005 % in scale), with at most three x10 retries.",
+    "- tile binning in the forward-mode compositor with torch (9 s cumulative): numba's `tile_lists` builds "
+    "identical lists; the `jvp_numba_binning` variant measures it, and it was not adopted since it saved "
+    "nothing measurable end to end.",
+]
+
+
+def _previous_refine():
+    """refine() from PREVIOUS_REFINEMENT, loaded from git into its own module (same package context)."""
+    import importlib.util
+    import types
+
+    src = subprocess.run(["git", "show", f"{PREVIOUS_REFINEMENT}:photoreg/registration/refine.py"], cwd=ROOT,
+                         capture_output=True, text=True, check=True).stdout
+    mod = types.ModuleType("photoreg.registration._refine_previous")
+    mod.__package__ = "photoreg.registration"
+    exec(compile(src, f"refine.py@{PREVIOUS_REFINEMENT}", "exec"), mod.__dict__)
+    return mod.refine
 
 
 class rendering_mode:
@@ -72,7 +110,11 @@ class rendering_mode:
     def __enter__(self):
         from photoreg.rendering import jvp, numba_backend, projection
 
-        self.saved = (projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians)
+        from photoreg.registration import pipeline
+
+        self.saved = (projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians, pipeline.refine)
+        if self.patch == "previous_refinement":
+            pipeline.refine = _previous_refine()
         if self.baseline:
             projection._numba = None  # _fast_path_ok() is then False everywhere
             numba_backend.RADIX_MIN = 1 << 62
@@ -83,7 +125,9 @@ class rendering_mode:
     def __exit__(self, *exc):
         from photoreg.rendering import jvp, numba_backend, projection
 
-        projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians = self.saved
+        from photoreg.registration import pipeline
+
+        projection._numba, numba_backend.RADIX_MIN, jvp.bin_gaussians, pipeline.refine = self.saved
         return False
 
 
@@ -288,7 +332,7 @@ def main():
     ap.add_argument("--compare-baseline", action="store_true",
                     help="also run each pair with this round's rendering speed-ups off (before/after, alternating)")
     ap.add_argument("--variants", default="", help="also run these non-default variants: " + ", ".join(VARIANTS))
-    ap.add_argument("--profile", type=int, default=0, metavar="N", help="also run the 100k pair once under cProfile (its own row), top N functions")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="also run each pair once under cProfile (its own row), top N functions")
     ap.add_argument("--check", action="store_true", help="check the projection fast path is bitwise the torch path")
     ap.add_argument("--cli", action="store_true", help="also time `photoreg register` (a subprocess) on the files")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "register.md"))
@@ -336,7 +380,7 @@ def main():
                 fields = {k: val for k, val in VARIANTS[name].items() if not k.startswith("_")}
                 runs.append((f"variant {name}", RegistrationConfig(**{**overrides, **fields}), False,
                              VARIANTS[name].get("_patch"), 0))
-            if args.profile and size == "100k":  # a separate run: cProfile's overhead stays out of the other rows
+            if args.profile:  # a separate run: cProfile's overhead stays out of the other rows
                 runs.append((runs[0][0] + ", under cProfile", config, False, None, 0))
             for label, cfg, baseline, patch, rep in runs:
                 prof_n = args.profile if label.endswith("under cProfile") else 0
@@ -422,7 +466,10 @@ def render_report(rows, args, overrides, threads, t_warm, checks, cli_rows) -> s
     if any(r["label"].startswith("variant") for r in rows):
         lines += ["", "`variant ...` rows are NOT the defaults: registration-side changes measured for what they would "
                   "save (see VARIANTS in the script); `jvp_numba_binning` replaces the forward-mode compositor's torch "
-                  "tile binning with `numba_backend.tile_lists` (identical lists) by monkeypatching."]
+                  "tile binning with `numba_backend.tile_lists` (identical lists) by monkeypatching; `previous_refinement` runs "
+                  f"photoreg/registration/refine.py as it was at commit {PREVIOUS_REFINEMENT} (before the changes below) "
+                  "in the same process."]
+    lines += ["", "## What the profile showed and what was changed", "", *PROFILE_NOTES]
     for r in rows:
         if r.get("profile"):
             lines += ["", f"## cProfile of the {r['size']} {r['label']} run", "", "```", r["profile"].strip(), "```"]
