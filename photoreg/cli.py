@@ -47,18 +47,15 @@ def check_output(path, inputs=(), overwrite: bool = False) -> Path:
 def _load_sim3_json(path):
     from .geometry.sim3 import Sim3
 
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(path, f"not a readable JSON file ({e})") from None
+    from .io.cameras import _load_json, _matrix
+
+    data = _load_json(path)  # InputError for a missing, unreadable, non-UTF-8 or malformed file
     if not isinstance(data, dict) or "matrix" not in data:
         raise InputError(path, 'expected a JSON object with a 4x4 "matrix"')
+    M = _matrix(path, "transform", data["matrix"], "matrix", (4, 4))  # finite JSON numbers only
     try:
-        return Sim3.from_matrix(data["matrix"])
-    except (ValueError, TypeError) as e:
+        return Sim3.from_matrix(M)
+    except (ValueError, TypeError, OverflowError) as e:
         raise InputError(path, f'"matrix" is not a valid similarity transform: {e}') from None
 
 
@@ -70,13 +67,24 @@ def _print(args, text: str, payload=None):
 
 
 # --- commands --------------------------------------------------------------------
+def _warn(lines) -> None:
+    for line in lines:
+        print(f"photoreg: warning: {line}", file=sys.stderr)
+
+
 def cmd_info(args) -> int:
     from .io import load_model
+    from .io.validate import check_model
     from .stats import format_stats, model_stats
 
     model = load_model(args.model)
     stats = model_stats(model)
-    _print(args, f"{args.model}\n{format_stats(stats)}", {"file": str(args.model), **stats})
+    check = check_model(model, args.model)
+    stats["validation"] = check.to_dict()
+    text = format_stats(stats)
+    if check.dropped:
+        text += f"\nWould be dropped  {check.dropped:,} ({check.drop_summary()}) by transform/register"
+    _print(args, f"{args.model}\n{text}", {"file": str(args.model), **stats})
     return 0
 
 
@@ -99,8 +107,12 @@ def cmd_transform(args) -> int:
 
         T = Sim3.from_params(math.log(scale), rotvec, t)
     out = check_output(args.output, [args.input], args.overwrite)
-    model = load_model(args.input)
-    save_model(T.apply_to_model(model), out)
+    from .geometry.transform import transform_model
+    from .io.validate import clean_model
+
+    model, check = clean_model(load_model(args.input), args.input)
+    _warn(check.messages())
+    save_model(transform_model(model, T, inplace=True), out)  # in place: one copy of the model in memory
     _print(args, f"wrote {out} ({len(model)} Gaussians, {T})", {"output": str(out), **T.to_dict()})
     return 0
 

@@ -153,7 +153,7 @@ class GaussianModel:
         """True for Gaussians whose every attribute is finite."""
         ok = torch.ones(len(self), dtype=torch.bool, device=self.device)
         for v in self.tensors().values():
-            ok &= torch.isfinite(v.reshape(len(self), -1)).all(dim=1)
+            ok &= torch.isfinite(v.flatten(1)).all(dim=1) if v.ndim > 1 else torch.isfinite(v)
         return ok
 
     def __repr__(self) -> str:

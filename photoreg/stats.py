@@ -46,7 +46,8 @@ def model_stats(model: GaussianModel) -> dict:
     saturated = int(((opac32 == 0) | (opac32 == 1)).sum())
     opacity = _summary(_np64(torch.sigmoid(logits.to(torch.float64))),
                        ("min", "mean", "median", "max"))
-    scale = _summary(np.exp(_np64(model.log_scales)).reshape(-1), ("min", "median", "max"))
+    with np.errstate(over="ignore"):  # a huge log-scale is reported as inf, not warned about
+        scale = _summary(np.exp(_np64(model.log_scales)).reshape(-1), ("min", "median", "max"))
 
     non_finite = {name: int((~torch.isfinite(t.detach())).sum()) for name, t in
                   model.tensors().items()}

@@ -166,6 +166,9 @@ def test_type_aliases_and_other_elements(tmp_path):
     camera = np.zeros(2, dtype=[("a", "<f8"), ("b", "u1")]).tobytes()
     face = b"\x03" + np.arange(3, dtype="<i4").tobytes()
     (tmp_path / "a.ply").write_bytes(head + camera + rows.tobytes() + face * 3 + b"junk")
+    with pytest.raises(InputError, match="header/body mismatch.*4 more"):  # data the header does not declare
+        read_ply(tmp_path / "a.ply")
+    (tmp_path / "a.ply").write_bytes(head + camera + rows.tobytes() + face * 3)
     m = read_ply(tmp_path / "a.ply")
     assert m.means[:, 0].tolist() == [1.5, -2.0]
     assert m.sh_degree == 0

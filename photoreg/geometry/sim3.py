@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 import torch
 
@@ -50,12 +52,13 @@ class Sim3:
             raise ValueError("last row of the matrix must be 0 0 0 1")
         A = M[:3, :3]
         det = torch.linalg.det(A)
-        if det <= 0:
-            raise ValueError("upper 3x3 has non-positive determinant (a reflection or degenerate)")
+        if not (0 < det < math.inf):  # NaN (overflowing entries) fails this too
+            raise ValueError("upper 3x3 has a non-positive or non-finite determinant (a reflection, "
+                             "degenerate or overflowing)")
         s = det ** (1.0 / 3.0)
         R = A / s
         err = (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()
-        if err > tol:
+        if not err <= tol:
             raise ValueError(f"upper 3x3 is not a scaled rotation (|R^T R - I| = {err:.2e})")
         # project to the nearest rotation so the stored R is exact
         U, _, Vh = torch.linalg.svd(R)

@@ -13,12 +13,20 @@ from .sim3 import Sim3
 _NORMALS = ("nx", "ny", "nz")
 
 
-def transform_model(model: GaussianModel, T: Sim3) -> GaussianModel:
+_CHUNK = 1 << 18  # Gaussians per block in the in-place path
+
+
+def transform_model(model: GaussianModel, T: Sim3, *, inplace: bool = False) -> GaussianModel:
     """x' = s R x + t applied to means, orientations, scales and view-dependent colour.
 
     Differentiable with respect to T's tensors. Opacity is unchanged; SH degree >= 1 is rotated
     so that the colour seen along direction d equals the original colour along R^T d.
+
+    inplace=True overwrites `model`'s own tensors (and normals) block by block and returns it:
+    the same values, no gradient, and no second copy of the model in memory (for large files).
     """
+    if inplace:
+        return _transform_inplace(model, T)
     dtype = model.means.dtype
     R = T.R.to(model.device)
     means = (T.scale * (model.means.to(torch.float64) @ R.T) + T.t.to(model.device)).to(dtype)
@@ -34,3 +42,31 @@ def transform_model(model: GaussianModel, T: Sim3) -> GaussianModel:
         for i, k in enumerate(_NORMALS):
             extras[k] = n[:, i].astype(model.extras[k].dtype)
     return GaussianModel(means, quats, log_scales, model.opacity_logits, sh, extras)
+
+
+def _transform_inplace(model: GaussianModel, T: Sim3) -> GaussianModel:
+    with torch.no_grad():
+        dtype, dev = model.means.dtype, model.device
+        R = T.R.detach().to(dev)
+        s = T.scale.detach()
+        t = T.t.detach().to(dev)
+        q_R = matrix_to_quat(R).to(dtype)
+        R_sh = R.to(dtype)
+        degree = model.sh_degree
+        for start in range(0, len(model), _CHUNK):
+            sl = slice(start, start + _CHUNK)
+            m = model.means[sl]
+            m.copy_((s * (m.to(torch.float64) @ R.T) + t).to(dtype))
+            q = quat_multiply(q_R.expand_as(model.quats[sl]), model.quats[sl])
+            model.quats[sl] = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+            if degree > 0:
+                model.sh[sl] = rotate_sh(model.sh[sl], R_sh)
+        model.log_scales.add_(torch.log(s).to(dtype))
+        if all(n in model.extras for n in _NORMALS):
+            Rn = T.R.detach().cpu().numpy().T
+            for start in range(0, len(model), _CHUNK):
+                sl = slice(start, start + _CHUNK)
+                n = np.stack([model.extras[k][sl].astype(np.float64) for k in _NORMALS], axis=1) @ Rn
+                for i, k in enumerate(_NORMALS):
+                    model.extras[k][sl] = n[:, i].astype(model.extras[k].dtype)
+    return model

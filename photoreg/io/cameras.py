@@ -51,7 +51,10 @@ _ORTHO_TOL = 1e-3
 def _number(path, where: str, value, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(path, f"{where}: '{key}' is not a number ({value!r})")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # a JSON integer beyond the double range
+        x = math.inf
     if not math.isfinite(x):
         raise InputError(path, f"{where}: '{key}' is not finite ({value!r})")
     return x
@@ -90,6 +93,29 @@ def _check_rotation(path, where: str, R: np.ndarray, what: str = "rotation") -> 
                                f"rotation")
 
 
+MAX_IMAGE_SIZE = 65536  # pixels per side
+MAX_FOV_DEG = 170.0  # a pinhole image wider than this is not a pinhole camera (fisheye: undistort it)
+MAX_PIXEL_ASPECT = 10.0  # fx/fy (or fy/fx)
+
+
+def _check_intrinsics(path, where, fx, fy, cx, cy, width, height) -> None:
+    """Intrinsics no real pinhole camera has (they would make rendering meaningless)."""
+    if width > MAX_IMAGE_SIZE or height > MAX_IMAGE_SIZE:
+        raise InputError(path, f"{where}: image size {width}x{height} is larger than "
+                               f"{MAX_IMAGE_SIZE} pixels per side")
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise InputError(path, f"{where}: principal point ({cx:g}, {cy:g}) is outside the "
+                               f"{width}x{height} image")
+    for key, f, size in (("fx", fx, width), ("fy", fy, height)):
+        fov = math.degrees(2 * math.atan(0.5 * size / f))
+        if fov > MAX_FOV_DEG:
+            raise InputError(path, f"{where}: focal length {key} = {f:g} gives a field of view of "
+                                   f"{fov:.1f} deg (more than {MAX_FOV_DEG:g}: not a pinhole camera)")
+    if max(fx / fy, fy / fx) > MAX_PIXEL_ASPECT:
+        raise InputError(path, f"{where}: fx = {fx:g} and fy = {fy:g} differ more than "
+                               f"{MAX_PIXEL_ASPECT:g}x (impossible pixel aspect ratio)")
+
+
 def _make_camera(path, where, *, R_c2w, center, fx, fy, cx, cy, width, height, name) -> Camera:
     for key, f in (("fx", fx), ("fy", fy)):
         if not f > 0:
@@ -99,6 +125,7 @@ def _make_camera(path, where, *, R_c2w, center, fx, fy, cx, cy, width, height, n
             raise InputError(path, f"{where}: {key} is not finite")
     if width <= 0 or height <= 0:
         raise InputError(path, f"{where}: image size {width}x{height} is not positive")
+    _check_intrinsics(path, where, fx, fy, cx, cy, width, height)
     _check_rotation(path, where, R_c2w)
     if not np.isfinite(center).all():
         raise InputError(path, f"{where}: camera centre is not finite")

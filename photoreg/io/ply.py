@@ -17,6 +17,7 @@ reported as :class:`photoreg.errors.InputError`.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -245,7 +246,23 @@ def _read_exact_into(f, buf: memoryview) -> int:
     return got
 
 
+_CHUNK_BYTES = 32 << 20  # binary vertex data is read (and written) in blocks of about this size
+
+
 def _binary_vertices(f, path, header: _Header, vi: int) -> _Columns:
+    """The whole vertex table in one array (for read_ply_vertices; read_ply reads in chunks)."""
+    names, n, chunks = _binary_chunks(f, path, header, vi, rows_per_chunk=None)
+    parts = list(chunks)
+    return parts[0][1] if parts else None
+
+
+def _binary_chunks(f, path, header: _Header, vi: int, rows_per_chunk: int | None = 0):
+    """(names, count, iterator of (first row, _Columns)) over the binary vertex table.
+
+    Sizes are checked against the file before anything is allocated; the iterator checks the
+    data after the vertex table (header/body mismatch) once the last chunk is read.
+    rows_per_chunk: None for one chunk, 0 for blocks of about _CHUNK_BYTES.
+    """
     order = _FORMATS[header.format]
     size = _file_size(f)
     pos = header.length
@@ -275,17 +292,87 @@ def _binary_vertices(f, path, header: _Header, vi: int) -> _Columns:
                                f"{dt.itemsize} bytes), found {max(size - pos, 0)}")
     names = [p.name for p in vert.properties]
     kinds = [p.kind for p in vert.properties]
-    if len(set(kinds)) == 1:  # the usual case: every property float32 -> one (N, P) matrix
-        arr = np.empty((n, len(names)), dtype=order + kinds[0])
-        target = dict(matrix=arr)
+    if rows_per_chunk is None:
+        rows = max(n, 1)
     else:
-        arr = np.empty(n, dtype=dt)
-        target = dict(table=arr)
-    got = _read_exact_into(f, memoryview(arr.reshape(-1).view(np.uint8)))
-    if got < nbytes:
-        raise InputError(path, f"truncated PLY: vertex data needs {nbytes} bytes ({n} vertices x "
-                               f"{dt.itemsize} bytes), found {got}")
-    return _Columns(names, kinds=kinds, **target)
+        rows = rows_per_chunk or max(1, _CHUNK_BYTES // max(dt.itemsize, 1))
+
+    def chunks():
+        done = 0
+        while done < n or (n == 0 and rows_per_chunk is None and done == 0):
+            m = min(rows, n - done)
+            if len(set(kinds)) == 1:  # the usual case: every property float32 -> one (m, P) matrix
+                arr = np.empty((m, len(names)), dtype=order + kinds[0])
+                target = dict(matrix=arr)
+            else:
+                arr = np.empty(m, dtype=dt)
+                target = dict(table=arr)
+            got = _read_exact_into(f, memoryview(arr.reshape(-1).view(np.uint8)))
+            if got < m * dt.itemsize:
+                raise InputError(path, f"truncated PLY: vertex data needs {nbytes} bytes ({n} vertices x "
+                                       f"{dt.itemsize} bytes), found {done * dt.itemsize + got}")
+            yield done, _Columns(names, kinds=kinds, **target)
+            done += m
+            if n == 0:
+                break
+        _check_binary_tail(path, f, header, vi, order, size, pos + nbytes)
+
+    return names, n, chunks()
+
+
+_MAX_TAIL_ROWS = 200_000
+
+
+def _list_element_size(path, f, elem: _Element, order: str, available: int) -> int:
+    """Bytes taken by a binary element with list properties (walked row by row)."""
+    data = f.read(available)
+    pos = 0
+    for _ in range(elem.count):
+        for p in elem.properties:
+            if p.kind is not None:
+                pos += np.dtype(p.kind).itemsize
+                continue
+            ct, it = np.dtype(order + p.list_types[0]), np.dtype(order + p.list_types[1])
+            if pos + ct.itemsize > len(data):
+                pos = len(data) + 1
+                break
+            n = int(np.frombuffer(data, ct, 1, pos)[0])
+            if n < 0:
+                raise InputError(path, f"element {elem.name!r}: negative list length {n}")
+            pos += ct.itemsize + n * it.itemsize
+        if pos > len(data):
+            raise InputError(path, f"truncated PLY: element {elem.name!r} needs more than the "
+                                   f"{available} bytes left after the vertex data")
+    return pos
+
+
+def _check_binary_tail(path, f, header: _Header, vi: int, order: str, size: int | None, end: int) -> None:
+    """Header/body mismatch: the body must end where the declared elements end.
+
+    Elements after the vertex element with list properties are walked row by row (not checked
+    beyond _MAX_TAIL_ROWS rows). More data than declared means the header's counts or property
+    types do not describe the body (e.g. an edited vertex count).
+    """
+    if size is None:
+        return
+    rest = header.elements[vi + 1:]
+    expected = end
+    for i, e in enumerate(rest):
+        if e.has_lists() and e.count:
+            if sum(x.count for x in rest[i:]) > _MAX_TAIL_ROWS:
+                return  # too many rows to walk: not checked
+            f.seek(expected)
+            expected += _list_element_size(path, f, e, order, size - expected)
+        else:
+            expected += e.count * e.dtype(order).itemsize
+    if size > expected:
+        raise InputError(path, f"header/body mismatch: the declared elements end at byte {expected} but "
+                               f"the file has {size} bytes ({size - expected} more; wrong vertex count "
+                               f"or property types in the header?)")
+    if size < expected:
+        after = rest[0].name if rest else "vertex"
+        raise InputError(path, f"truncated PLY: the elements after the vertex data ({after!r}...) need "
+                               f"{expected - end} bytes, found {size - end}")
 
 
 _LOADTXT_ERR = re.compile(r"at row (\d+), column (\d+)")
@@ -297,9 +384,10 @@ def _ascii_vertices(f, path, header: _Header, vi: int) -> _Columns:
     kinds = [p.kind for p in vert.properties]
     n = vert.count
     skip = sum(e.count for e in header.elements[:vi])
-    if n == 0:
-        return _Columns(names, matrix=np.zeros((0, len(names))), kinds=kinds)
     text = f.read().decode("latin-1")
+    if n == 0:
+        _check_ascii_tail(path, header, vi, text, skip)
+        return _Columns(names, matrix=np.zeros((0, len(names))), kinds=kinds)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -314,6 +402,8 @@ def _ascii_vertices(f, path, header: _Header, vi: int) -> _Columns:
             prop = names[col - 1] if 1 <= col <= len(names) else f"column {col}"
             msg = f"vertex {row}, property {prop!r}: {token!r} is not a number"
         raise InputError(path, f"bad ascii vertex data: {msg}") from None
+    if data.shape[0] == n:
+        _check_ascii_tail(path, header, vi, text, skip + n)
     del text
     if data.shape[0] < n:
         raise InputError(path, f"truncated PLY: expected {n} ascii vertex rows, found "
@@ -334,6 +424,20 @@ def _ascii_vertices(f, path, header: _Header, vi: int) -> _Columns:
     return _Columns(names, matrix=data, kinds=kinds)
 
 
+def _check_ascii_tail(path, header: _Header, vi: int, text: str, rows_used: int) -> None:
+    """Header/body mismatch: non-empty lines beyond the rows the header declares."""
+    declared = sum(e.count for e in header.elements[vi + 1:])
+    n = header.elements[vi].count
+    extra = sum(1 for ln in text.splitlines()[rows_used - n:] if ln.strip()) - n - declared
+    if extra > 0:
+        raise InputError(path, f"header/body mismatch: {extra} more ascii data rows than "
+                               f"the header declares ({header.elements[vi].count} vertices"
+                               + (f" + {declared} rows of later elements" if declared else "") + ")")
+    if extra < 0:
+        raise InputError(path, f"truncated PLY: {-extra} of the {declared} ascii rows declared after "
+                               f"the vertex data are missing")
+
+
 def _open_for_read(path):
     try:
         return open(path, "rb")
@@ -345,30 +449,40 @@ def _open_for_read(path):
         raise InputError(path, f"cannot open: {e.strerror or e}") from None
 
 
+def _vertex_header(f, path) -> tuple[_Header, int]:
+    header = _parse_header(f, path)
+    vis = [i for i, e in enumerate(header.elements) if e.name == "vertex"]
+    if not vis:
+        raise InputError(path, "the PLY file has no 'vertex' element")
+    if len(vis) > 1:
+        raise InputError(path, "the PLY file has more than one 'vertex' element")
+    vi = vis[0]
+    for p in header.elements[vi].properties:
+        if p.kind is None:
+            raise InputError(path, f"the vertex element has a list property {p.name!r} "
+                                   f"(3DGS vertices have scalar properties only)")
+    return header, vi
+
+
+@contextlib.contextmanager
+def _read_errors(path, what: str):
+    try:
+        yield
+    except InputError:
+        raise
+    except MemoryError:
+        raise InputError(path, f"not enough memory to {what}") from None
+    except OSError as e:
+        raise InputError(path, f"read error: {e.strerror or e}") from None
+
+
 def _read_vertex_columns(path) -> tuple[_Columns, _Header]:
-    with _open_for_read(path) as f:
-        try:
-            header = _parse_header(f, path)
-            vis = [i for i, e in enumerate(header.elements) if e.name == "vertex"]
-            if not vis:
-                raise InputError(path, "the PLY file has no 'vertex' element")
-            if len(vis) > 1:
-                raise InputError(path, "the PLY file has more than one 'vertex' element")
-            vi = vis[0]
-            for p in header.elements[vi].properties:
-                if p.kind is None:
-                    raise InputError(path, f"the vertex element has a list property {p.name!r} "
-                                           f"(3DGS vertices have scalar properties only)")
-            if header.format == "ascii":
-                cols = _ascii_vertices(f, path, header, vi)
-            else:
-                cols = _binary_vertices(f, path, header, vi)
-        except InputError:
-            raise
-        except MemoryError:
-            raise InputError(path, "not enough memory to read the vertex data") from None
-        except OSError as e:
-            raise InputError(path, f"read error: {e.strerror or e}") from None
+    with _open_for_read(path) as f, _read_errors(path, "read the vertex data"):
+        header, vi = _vertex_header(f, path)
+        if header.format == "ascii":
+            cols = _ascii_vertices(f, path, header, vi)
+        else:
+            cols = _binary_vertices(f, path, header, vi)
     return cols, header
 
 
@@ -382,9 +496,23 @@ def read_ply_vertices(path) -> dict[str, np.ndarray]:
 
 
 def read_ply(path) -> GaussianModel:
-    """Read a 3DGS model from a PLY file (see the module docstring for the layout)."""
-    cols, _ = _read_vertex_columns(path)
-    names = cols.names
+    """Read a 3DGS model from a PLY file (see the module docstring for the layout).
+
+    Binary vertex data is read in blocks of about _CHUNK_BYTES straight into the model's arrays,
+    so the peak memory is the model plus one block (not the file's table plus the model).
+    """
+    with _open_for_read(path) as f, _read_errors(path, "hold the model"):
+        header, vi = _vertex_header(f, path)
+        if header.format == "ascii":
+            cols = _ascii_vertices(f, path, header, vi)
+            names, n, chunks = cols.names, cols.rows, iter([(0, cols)])
+            del cols
+        else:
+            names, n, chunks = _binary_chunks(f, path, header, vi)
+        return _model_from_chunks(path, names, n, chunks, header.elements[vi])
+
+
+def _model_from_chunks(path, names: list[str], n: int, chunks, vert: _Element) -> GaussianModel:
     present = set(names)
     missing = [r for r in _REQUIRED if r not in present]
     if missing:
@@ -400,21 +528,29 @@ def read_ply(path) -> GaussianModel:
                                f"{len(rest) - 1}: f_rest_{gaps[0]} is missing")
     degree = _SH_REST_COUNTS[len(rest)]
     k = num_sh_coeffs(degree)
+    standard = _STANDARD_NON_EXTRA | set(rest.values())
+    kinds = {p.name: p.kind for p in vert.properties}
 
-    try:
-        means = cols.float32(["x", "y", "z"])
-        sh = np.empty((cols.rows, k, 3), dtype=np.float32)
-        cols.fill(sh[:, 0, :], [f"f_dc_{c}" for c in range(3)])
+    means = np.empty((n, 3), dtype=np.float32)
+    sh = np.empty((n, k, 3), dtype=np.float32)
+    opacity = np.empty(n, dtype=np.float32)
+    log_scales = np.empty((n, 3), dtype=np.float32)
+    quats = np.empty((n, 4), dtype=np.float32)
+    extras = {nm: np.empty(n, dtype=np.dtype(kinds[nm]).newbyteorder("=")) for nm in names if nm not in standard}
+    dc = [f"f_dc_{c}" for c in range(3)]
+    f_rest = [f"f_rest_{i}" for i in range(3 * (k - 1))]
+    for start, cols in chunks:
+        sl = slice(start, start + cols.rows)
+        cols.fill(means[sl], ["x", "y", "z"])
+        cols.fill(sh[sl, 0, :], dc)
         if k > 1:  # f_rest is channel-major: f_rest[c * (k-1) + j - 1] -> sh[:, j, c]
-            cols.fill(sh[:, 1:, :].transpose(0, 2, 1), [f"f_rest_{i}" for i in range(3 * (k - 1))])
-        opacity = cols.float32(["opacity"]).reshape(-1)
-        log_scales = cols.float32(["scale_0", "scale_1", "scale_2"])
-        quats = _normalise_quats(cols.float32(["rot_0", "rot_1", "rot_2", "rot_3"]))
-        standard = _STANDARD_NON_EXTRA | set(rest.values())
-        extras = {n: cols.native(n) for n in names if n not in standard}
-    except MemoryError:
-        raise InputError(path, "not enough memory to hold the model") from None
-    del cols
+            cols.fill(sh[sl, 1:, :].transpose(0, 2, 1), f_rest)
+        cols.fill(opacity[sl].reshape(-1, 1), ["opacity"])
+        cols.fill(log_scales[sl], ["scale_0", "scale_1", "scale_2"])
+        _normalise_quats(cols.fill(quats[sl], ["rot_0", "rot_1", "rot_2", "rot_3"]))
+        for nm, arr in extras.items():
+            arr[sl] = cols.native(nm)
+        del cols
     return GaussianModel(
         means=torch.from_numpy(means),
         quats=torch.from_numpy(quats),
@@ -495,7 +631,7 @@ def write_ply(model: GaussianModel, path) -> None:
     layout = [(["x", "y", "z"], means)]
     layout.append((["nx", "ny", "nz"], None))
     layout.append(([f"f_dc_{c}" for c in range(3)], sh[:, 0, :]))
-    rest = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, 3 * (k - 1))  # channel-major
+    rest = sh[:, 1:, :].transpose(0, 2, 1)  # channel-major (a view; flattened chunk by chunk)
     layout.append(([f"f_rest_{i}" for i in range(3 * (k - 1))], rest))
     layout.append((["opacity"], _to_numpy32(model.opacity_logits).reshape(n, 1)))
     layout.append(([f"scale_{i}" for i in range(3)], _to_numpy32(model.log_scales)))
@@ -528,17 +664,23 @@ def write_ply(model: GaussianModel, path) -> None:
     header_bytes = ("\n".join(header) + "\n").encode("ascii")
 
     kinds = {kind for _, kind in fields}
-    if kinds == {"f4"}:  # one (N, P) float32 matrix, filled block by block
-        body = np.empty((n, len(fields)), dtype="<f4")
-        j = 0
-        for names, _, values in blocks:
-            body[:, j:j + len(names)] = values
-            j += len(names)
-    else:
-        body = np.empty(n, dtype=np.dtype([(nm, "<" + kind) for nm, kind in fields]))
-        for names, _, values in blocks:
-            for i, nm in enumerate(names):
-                body[nm] = values[:, i]
+    row_dtype = np.dtype([(nm, "<" + kind) for nm, kind in fields])
+    rows = max(1, _CHUNK_BYTES // row_dtype.itemsize)  # the body is assembled and written in chunks
     with atomic_write(path) as fh:
         fh.write(header_bytes)
-        fh.write(memoryview(body.reshape(-1).view(np.uint8)))
+        for start in range(0, n, rows):
+            sl = slice(start, min(n, start + rows))
+            m = sl.stop - sl.start
+            if kinds == {"f4"}:  # one (m, P) float32 matrix, filled block by block
+                body = np.empty((m, len(fields)), dtype="<f4")
+                j = 0
+                for names, _, values in blocks:
+                    body[:, j:j + len(names)] = values[sl].reshape(m, len(names))
+                    j += len(names)
+            else:
+                body = np.empty(m, dtype=row_dtype)
+                for names, _, values in blocks:
+                    part = values[sl].reshape(m, len(names))
+                    for i, nm in enumerate(names):
+                        body[nm] = part[:, i]
+            fh.write(memoryview(body.reshape(-1).view(np.uint8)))

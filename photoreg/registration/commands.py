@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def write_json(path: Path, doc: dict) -> None:
     atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
 
 
-def _prepare_outdir(outdir, inputs, overwrite: bool) -> Path:
+def _prepare_outdir(outdir, inputs, overwrite: bool, create: bool = True) -> Path:
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(outdir, "output path exists and is not a directory")
@@ -37,7 +38,8 @@ def _prepare_outdir(outdir, inputs, overwrite: bool) -> Path:
         for i in inputs:
             if i and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
                 raise InputError(p, "output would overwrite an input file")
-    outdir.mkdir(parents=True, exist_ok=True)
+    if create:
+        outdir.mkdir(parents=True, exist_ok=True)
     return outdir
 
 
@@ -62,28 +64,86 @@ def _config(args):
 
 
 def cmd_register(args) -> int:
-    from ..io import load_model, read_cameras, save_model
+    from ..io import read_cameras
     from .pipeline import register
 
     if len(args.models) != 2 or getattr(args, "cameras", None):  # any number of models: multi_commands.py
         from .multi_commands import cmd_register_many
 
         return cmd_register_many(args)
-    outdir = _prepare_outdir(args.output, args.models, args.overwrite)
-    a, b = (load_model(p) for p in args.models)
+    outdir = _prepare_outdir(args.output, args.models, args.overwrite, create=False)
+    a, b, checks, notes = load_for_registration(args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
     cams_b = read_cameras(args.cameras_b) if args.cameras_b else None
     result = register(a, b, cams_a, cams_b, config=_config(args))
     doc = registration_json([Path(p).name for p in args.models], result)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
-    write_json(outdir / "registration.json", doc)
+    for entry, check in zip(doc["models"], checks):
+        entry["input_check"] = check.to_dict()
+    if notes:
+        doc["notes"] = notes
+    fused = None
     if result.success or (args.force and result.transform is not None):
-        save_model(result.fuse(a, b, mode=args.fuse), outdir / "fused.ply")
+        fused = result.fuse(a, b, mode=args.fuse)
+    _write_outputs(outdir, doc, fused)
     _report(args, result, outdir)
     if not result.success:
         raise RegistrationFailed(f"registration failed: {result.reason}"
                                  + ("" if args.force else "; no fused.ply written (use --force to write it anyway)"))
     return 0
+
+
+def load_for_registration(paths):
+    """Load and validate the models of `photoreg register`: (model_a, model_b, checks, notes).
+
+    Non-finite and degenerate Gaussians are dropped (counted, and reported on stderr); a model
+    with fewer than MIN_REGISTER_GAUSSIANS usable Gaussians is an InputError naming its file.
+    """
+    import sys
+
+    from ..io import load_model
+    from ..io.validate import MIN_REGISTER_GAUSSIANS, clean_model, sh_degree_note
+
+    models, checks, notes = [], [], []
+    for p in paths:
+        model, check = clean_model(load_model(p), p, min_gaussians=MIN_REGISTER_GAUSSIANS)
+        models.append(model)
+        checks.append(check)
+        notes += check.messages()
+    note = sh_degree_note(paths, models)
+    if note:
+        notes.append(note)
+    for line in notes:
+        print(f"photoreg: warning: {line}", file=sys.stderr)
+    return models[0], models[1], checks, notes
+
+
+def _write_outputs(outdir: Path, doc: dict, fused) -> None:
+    """registration.json (and fused.ply) written together: both temporary files are complete
+    before either is renamed into place, so an interruption or a full disk leaves the previous
+    state (no new files, or the old ones). A fused.ply left from an earlier run (only possible
+    with --overwrite) is removed when this run writes none: it would not match registration.json."""
+    from ..io.ply import write_ply
+    from ..io.safe import atomic_path
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    fused_path = outdir / "fused.ply"
+    json_path = outdir / "registration.json"
+    with contextlib.ExitStack() as stack:
+        tmp_fused = stack.enter_context(atomic_path(fused_path)) if fused is not None else None
+        tmp_json = stack.enter_context(atomic_path(json_path))
+        for final, tmp, write in ((fused_path, tmp_fused, lambda t: write_ply(fused, t)),
+                                  (json_path, tmp_json, lambda t: write_json(t, doc))):
+            if tmp is None:
+                continue
+            try:
+                write(tmp)
+            except InputError as e:  # name the output, not its temporary file
+                if e.path != str(tmp):
+                    raise
+                raise InputError(final, e.problem) from None
+    if fused is None and fused_path.is_file():
+        fused_path.unlink()
 
 
 def _report(args, result, outdir, extra: str = ""):
