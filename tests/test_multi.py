@@ -146,3 +146,27 @@ def test_cli_demo_models(tmp_path, capsys):
         assert e["final"]["rotation_deg"] < 1.0 and e["final"]["scale_rel"] < 0.01
     for name in ("fused.ply", "model_00.ply", "model_02.ply", "cameras_01.json"):
         assert (Path(out) / name).exists()
+
+
+def test_joint_refinement_pulls_a_perturbed_model_back(chain_run):
+    import math
+
+    import torch
+
+    from photoreg.registration.joint import joint_refine
+
+    d = chain_run[0]
+    extent = float(d["meta"]["extent"])
+    truth = d["truths"]
+    c = truth[1].apply(d["models"][1].means.double()).mean(0)  # model 1's centre in frame 0
+    rot = Sim3.from_params(math.log(1.004), torch.tensor([0.0, 0.0, math.radians(0.4)]), torch.zeros(3))
+    about_c = Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64), c) @ rot @ \
+        Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64), -c)
+    poses = [truth[0], about_c @ truth[1], truth[2], None]
+    config = photoreg.RegistrationConfig(refine_widths=(64, 128), refine_iters=6, progress=False)
+    new, recs = joint_refine(d["models"], poses, {1: [0, 2]}, d["cameras"], config, order=[1])
+    e0 = transform_errors(poses[1], truth[1], d["models"][1].means, extent)
+    e1 = transform_errors(new[1], truth[1], d["models"][1].means, extent)
+    assert recs[0]["accepted"] and recs[0]["loss_final"] < recs[0]["loss_initial"]
+    assert e1["rotation_deg"] < 0.5 * e0["rotation_deg"] and e1["scale_rel"] < 0.5 * e0["scale_rel"], (e0, e1)
+    assert new[0] is poses[0] and new[2] is poses[2] and new[3] is None

@@ -10,8 +10,9 @@ The cost: rendering and feature extraction grow with the number of models, the c
 matching with the number of model pairs, and the expensive part (coarse + photometric refinement)
 with the number of promising (overlapping) pairs only.
 
-Not done here: a joint photometric refinement over all overlaps at once. The final poses come from
-the pose graph over the pairwise photometrically refined edges.
+Optional (MultiConfig.joint_refine, off by default): Gauss-Seidel photometric refinement of each model
+against all its neighbours at once after the pose graph (joint.py); not one simultaneous LM over all
+poses.
 """
 
 from __future__ import annotations
@@ -48,6 +49,10 @@ class MultiConfig:
     max_edge_rotation_deg: float = 3.0
     max_edge_scale: float = 0.03
     max_edge_translation: float = 0.03  # fraction of model 0's extent
+    # photometric refinement over the overlaps after the pose graph (joint.py; off by default: on the
+    # demo it did not improve on the pose graph, see benchmarks/results/multi_joint.md)
+    joint_refine: bool = False
+    joint_sweeps: int = 1
 
 
 @dataclass
@@ -60,6 +65,8 @@ class MultiRegistrationResult:
     timings: dict
     reasons: dict = field(default_factory=dict)  # model index -> why it was left out
     pair_results: dict = field(default_factory=dict)  # (i, j) -> RegistrationResult
+    joint: list | None = None  # joint photometric refinement steps (MultiConfig.joint_refine)
+    graph_transforms: list | None = None  # the pose graph's poses (== transforms without joint refinement)
 
     @property
     def left_out(self) -> list[int]:
@@ -97,8 +104,11 @@ class MultiRegistrationResult:
                 "component": g.component, "optimized": g.optimized, "iterations": g.iterations,
                 "cost_initial": g.cost_initial, "cost_final": g.cost_final, "loop_closure": g.loop_closure(),
             })
-        return {"models": models, "success": self.success, "left_out": [files[k] for k in self.left_out],
-                "graph": graph, "timings": self.timings}
+        out = {"models": models, "success": self.success, "left_out": [files[k] for k in self.left_out],
+               "graph": graph, "timings": self.timings}
+        if self.joint is not None:
+            out["joint_refinement"] = self.joint
+        return out
 
 
 def _log(config, msg):
@@ -208,6 +218,19 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
     timings["pose_graph"] = time.perf_counter() - t0
     timings["total"] = sum(v for k, v in timings.items() if k != "n_pairs_registered")
 
+    transforms, joint_records = sol.poses, None
+    if mc.joint_refine:
+        from .joint import joint_refine
+
+        t0 = time.perf_counter()
+        nbrs: dict[int, list[int]] = {}
+        for e in sol.edges:
+            nbrs.setdefault(e.i, []).append(e.j)
+            nbrs.setdefault(e.j, []).append(e.i)
+        transforms, joint_records = joint_refine(models, sol.poses, nbrs, [p[0] for p in prepared], config,
+                                                 sweeps=mc.joint_sweeps, log=lambda m: _log(config, m))
+        timings["joint_refine"] = time.perf_counter() - t0
+        timings["total"] += timings["joint_refine"]
     for pe, et, eg in zip(pose_edges, sol.errors_tree, sol.errors_global):
         e = edges[pe.info["edge"]]
         e["in_spanning_tree"] = any(sol.edges[k] is pe for k in sol.tree_edges)
@@ -223,8 +246,9 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
                 f"with model {e['j'] if e['i'] == k else e['i']}: {e['reason']}" for e in tried)
         else:
             reasons[k] = "registered only to models that are not connected to the first model"
-    return MultiRegistrationResult(transforms=sol.poses, tree_transforms=sol.tree_poses, candidates=candidates,
-                                   edges=edges, graph=sol, timings=timings, reasons=reasons, pair_results=pair_results)
+    return MultiRegistrationResult(transforms=transforms, tree_transforms=sol.tree_poses, candidates=candidates,
+                                   edges=edges, graph=sol, timings=timings, reasons=reasons, pair_results=pair_results,
+                                   joint=joint_records, graph_transforms=sol.poses)
 
 
 def solve_consistent(n: int, pose_edges: list[PoseEdge], centres, extents, mc: MultiConfig | None = None
