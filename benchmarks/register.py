@@ -59,6 +59,7 @@ VARIANTS = {
     "widths_64_128_views_6": {"refine_widths": (64, 128), "refine_views": 6},
     "jvp_numba_binning": {"_patch": "jvp_numba_binning"},
     "previous_refinement": {"_patch": "previous_refinement"},
+    "max_gaussians_50k": {"max_gaussians": 50_000},
 }
 # the refinement as it was before the profile-driven changes (git show of this file at that commit)
 PREVIOUS_REFINEMENT = "135a3df"

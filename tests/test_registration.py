@@ -88,10 +88,12 @@ def test_cli_register_without_cameras(tmp_path, capsys):
     d = make_demo_pair(overlap=0.6, seed=1)
     a, b = _write_pair(tmp_path, d)
     out = tmp_path / "out"
-    code = main(["register", str(a), str(b), "-o", str(out), "--quiet"])
+    code = main(["register", str(a), str(b), "-o", str(out), "--quiet", "--report"])
     assert code == 0, capsys.readouterr().err
     doc = json.loads((out / "registration.json").read_text())
     assert doc["models"][0]["file"] == "a.ply" and doc["models"][1]["file"] == "b.ply"
+    page = (out / "report.html").read_text()
+    assert page.count("<img") >= 6 and "data:image/png;base64," in page
     np.testing.assert_allclose(doc["models"][0]["matrix"], np.eye(4))
     T = Sim3.from_matrix(doc["models"][1]["matrix"])
     err = transform_errors(T, d["truth"], d["model_b"].means, float(d["meta"]["extent"]))
@@ -129,6 +131,28 @@ def test_cli_demo_writes_outputs(tmp_path, capsys):
     assert errors["final"]["rotation_deg"] < 1.0 and errors["final"]["scale_rel"] < 0.02
     assert "refine" not in doc["stages"]
     assert errors["psnr_fused"] > errors["psnr_fused_with_true_transform"] - 0.5
-    for name in ("fused.ply", "model_a.ply", "model_b.ply", "cameras_a.json", "cameras_b.json"):
+    for name in ("fused.ply", "model_a.ply", "model_b.ply", "cameras_a.json", "cameras_b.json", "report.html"):
         assert (out / name).exists()
     assert not [p for p in os.listdir(out) if p.endswith(".part")]
+
+
+def test_register_drops_unusable_gaussians_and_estimates_large_models_on_a_subset():
+    from photoreg.registration.pipeline import RegistrationConfig, _for_estimation
+
+    d = make_demo_pair(0.5, 0, 4000, width=64)
+    m = d["model_b"].clone()
+    n = len(m)
+    m.means[0, 1] = float("nan")
+    m.quats[1] = 0.0
+    out, info = _for_estimation(m, "model B", RegistrationConfig())
+    assert len(out) == n - 2 and info["non_finite"] == 1 and info["zero_quat"] == 1 and info["estimated_on"] == n - 2
+    k = n // 3
+    sub, info = _for_estimation(d["model_b"], "model B", RegistrationConfig(max_gaussians=k))
+    assert len(sub) == info["estimated_on"] == k
+    # the kept ones are the most visible: every kept Gaussian's opacity x area >= every dropped one's
+    ls = d["model_b"].log_scales.double()
+    vis = (torch.nn.functional.logsigmoid(d["model_b"].opacity_logits.double()) + ls.sum(1) - ls.min(1).values)
+    kept = torch.zeros(n, dtype=torch.bool)
+    idx = torch.cdist(sub.means.double(), d["model_b"].means.double()).argmin(1)
+    kept[idx] = True
+    assert int(kept.sum()) == k and float(vis[kept].min()) >= float(vis[~kept].max())

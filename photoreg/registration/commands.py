@@ -75,7 +75,8 @@ def cmd_register(args) -> int:
     a, b, checks, notes = load_for_registration(args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
     cams_b = read_cameras(args.cameras_b) if args.cameras_b else None
-    result = register(a, b, cams_a, cams_b, config=_config(args))
+    config = _config(args)
+    result = register(a, b, cams_a, cams_b, config=config)
     doc = registration_json([Path(p).name for p in args.models], result)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
     for entry, check in zip(doc["models"], checks):
@@ -86,6 +87,10 @@ def cmd_register(args) -> int:
     if result.success or (args.force and result.transform is not None):
         fused = result.fuse(a, b, mode=args.fuse)
     _write_outputs(outdir, doc, fused)
+    if args.report:
+        from ..report import write_report
+
+        write_report(outdir / "report.html", a, b, result, cams_a, cams_b, config)
     _report(args, result, outdir)
     if not result.success:
         raise RegistrationFailed(f"registration failed: {result.reason}"
@@ -159,7 +164,8 @@ def _report(args, result, outdir, extra: str = ""):
     lines.append("  timings: " + ", ".join(f"{k} {v:.1f}s" for k, v in result.timings.items()))
     if extra:
         lines.append(extra)
-    lines.append(f"  wrote {outdir}/registration.json" + (" and fused.ply" if (outdir / 'fused.ply').exists() else ""))
+    wrote = [n for n in ("fused.ply", "report.html") if (outdir / n).exists()]
+    lines.append(f"  wrote {outdir}/registration.json" + "".join(f", {n}" for n in wrote))
     print("\n".join(lines))
 
 
@@ -173,9 +179,15 @@ def cmd_demo(args) -> int:
     if not 0.05 <= args.overlap <= 0.9:
         raise InputError(None, f"--overlap must be in [0.05, 0.9], got {args.overlap}")
     outdir = _prepare_outdir(args.output, [], args.overwrite)
-    out = run_demo(args.overlap, args.seed, config=_config(args), n_gaussians=args.gaussians)
+    config = _config(args)
+    out = run_demo(args.overlap, args.seed, config=config, n_gaussians=args.gaussians)
     doc = write_demo_outputs(out, outdir, args.overlap, args.seed)
     e = doc["demo"]["errors"]
+    from ..report import write_report
+
+    d = out["data"]
+    write_report(outdir / "report.html", d["model_a"], d["model_b"], out["result"], d["cams_a"], d["cams_b"], config,
+                 title=f"photoreg demo (overlap {args.overlap}, seed {args.seed})", extra=_demo_errors_for_report(e))
     extra = ""
     if "final" in e:
         f, c = e["final"], e.get("coarse", {})
@@ -190,6 +202,18 @@ def cmd_demo(args) -> int:
     if not out["result"].success:
         raise RegistrationFailed(f"demo registration failed: {out['result'].reason}")
     return 0
+
+
+def _demo_errors_for_report(e: dict) -> dict:
+    out = {}
+    for stage in ("coarse", "final"):
+        if stage in e:
+            f = e[stage]
+            out[f"error vs truth ({stage})"] = (f"rotation {f['rotation_deg']:.3f} deg, translation "
+                                                f"{100 * f['translation_frac']:.3f} % of extent, scale {100 * f['scale_rel']:.3f} %")
+    if "psnr_fused" in e:
+        out["held-out PSNR"] = (f"{e['psnr_fused']:.2f} dB (true transform: {e['psnr_fused_with_true_transform']:.2f} dB)")
+    return out
 
 
 def _common(s):
@@ -214,6 +238,7 @@ def add_commands(sub) -> None:
     s.add_argument("--fuse", choices=["concat", "resolve"], default="concat",
                    help="stack both models, or keep the better-observed model in overlapping regions")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
+    s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
     s.add_argument("--retrieval", choices=["sift", "dinov2"])
     s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")
     s.add_argument("--coarse", choices=["keypoints", "dust3r"])

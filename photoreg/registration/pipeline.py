@@ -42,6 +42,7 @@ class RegistrationConfig:
     refine_views: int = 10
     depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
     min_confidence: float = 0.5
+    max_gaussians: int = 1_000_000  # larger models are estimated on their most visible Gaussians (0: all)
     backend: str = "auto"
     seed: int = 0
     progress: bool = False
@@ -110,6 +111,26 @@ def _check_model(model: GaussianModel, name: str):
         raise InputError(name, "model has non-finite values (drop them before registering)")
 
 
+def _for_estimation(model: GaussianModel, name: str, config: RegistrationConfig) -> tuple[GaussianModel, dict]:
+    """The Gaussians registration estimates from: the usable ones (the rest dropped and counted, see
+    io/validate.py) and, for models over config.max_gaussians, the most visible of them (opacity x
+    projected area): the small faint ones barely change a render at registration resolutions. The
+    transform found applies to the whole model (the caller fuses the models it passed)."""
+    from ..io.validate import MIN_REGISTER_GAUSSIANS, clean_model
+
+    model, check = clean_model(model, name, min_gaussians=MIN_REGISTER_GAUSSIANS)
+    info = check.to_dict()
+    if config.max_gaussians and len(model) > config.max_gaussians:
+        with torch.no_grad():
+            ls = model.log_scales.detach().to(torch.float64)
+            log_area = ls.sum(1) - ls.min(1).values  # the two largest axes
+            visibility = torch.nn.functional.logsigmoid(model.opacity_logits.detach().to(torch.float64)) + log_area
+            keep = torch.topk(visibility, config.max_gaussians, sorted=False).indices.sort().values
+        model = model.subset(keep)
+    info["estimated_on"] = len(model)
+    return model, info
+
+
 def _cameras_for(model, cameras, config, name):
     if cameras:
         return [c.resized(config.match_width) for c in cameras]
@@ -153,10 +174,11 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     from .retrieval import rank_pairs
 
     config = config or RegistrationConfig()
-    _check_model(model_a, "model A")
-    _check_model(model_b, "model B")
     timings: dict = {}
     stages: dict = {}
+    model_a, stages_input_a = _for_estimation(model_a, "model A", config)
+    model_b, stages_input_b = _for_estimation(model_b, "model B", config)
+    stages["input"] = {"a": stages_input_a, "b": stages_input_b}
     torch.manual_seed(config.seed)
 
     t0 = time.perf_counter()
