@@ -56,7 +56,7 @@ def resolve_row(row):
     from photoreg.demo.multi import make_demo_models
     from photoreg.eval.metrics import transform_errors
     from photoreg.geometry.sim3 import Sim3
-    from photoreg.registration.multi import edge_weight, solve_consistent
+    import photoreg.registration.multi as multi
     from photoreg.registration.posegraph import PoseEdge
     from photoreg.registration.views import robust_bounds
 
@@ -64,9 +64,9 @@ def resolve_row(row):
     n = len(d["models"])
     extent = float(d["meta"]["extent"])
     bounds = [robust_bounds(m) for m in d["models"]]
-    pe = [PoseEdge(e["i"], e["j"], Sim3.from_matrix(e["transform"]), edge_weight(e), {"k": k})
+    pe = [PoseEdge(e["i"], e["j"], Sim3.from_matrix(e["transform"]), multi.edge_weight(e), {"k": k})
           for k, e in enumerate(row["edges"]) if e["success"]]
-    sol, dropped = solve_consistent(n, pe, [b[0].numpy() for b in bounds], [b[1] for b in bounds])
+    sol, dropped = multi.solve_consistent(n, pe, [b[0].numpy() for b in bounds], [b[1] for b in bounds])
     errors = []
     for k, (m, truth) in enumerate(zip(d["models"], d["truths"])):
         e = {"model": k, "placed": sol.poses[k] is not None, "related": truth is not None}
@@ -83,6 +83,35 @@ def resolve_row(row):
                resolved=True, dropped_edges=[[e.i, e.j] for e in dropped],
                spanning_tree=[[sol.edges[k].i, sol.edges[k].j] for k in sol.tree_edges])
     return row
+
+
+def compare_weights(rows, exponents=(None, 2, 4, 8)):
+    """Pose-graph errors against the truth, over every accuracy row, for edge weights = confidence
+    (None) or confidence x overlap^p x min(1, inliers / 150): (label, tree errors, global errors)."""
+    import photoreg.registration.multi as multi
+
+    keep = multi.WEIGHT_EXPONENT
+    out = []
+    try:
+        for p in exponents:
+            if p is None:
+                orig = multi.edge_weight
+                multi.edge_weight = lambda e: float(e["confidence"])  # noqa: E731
+            else:
+                multi.WEIGHT_EXPONENT = p
+            tree, glob = [], []
+            for r in rows:
+                if r["kind"] != "accuracy":
+                    continue
+                q = resolve_row(json.loads(json.dumps(r)))
+                tree += [e["tree"] for e in q["errors"] if "tree" in e]
+                glob += [e["final"] for e in q["errors"] if "final" in e]
+            if p is None:
+                multi.edge_weight = orig
+            out.append(("confidence only" if p is None else f"confidence x overlap^{p} x inliers", tree, glob))
+    finally:
+        multi.WEIGHT_EXPONENT = keep
+    return out
 
 
 def _within(e):
@@ -160,17 +189,38 @@ def report(rows, path_md, meta):
     if tim:
         L += ["## Cost against the number of models", "",
               "| models | layout | model pairs | pairs registered | views (s) | discovery (s) | pairwise registration (s) "
-              "| pose graph (s) | total (s) | per registered pair (s) | load |", "|" + "---|" * 11]
+              "| pose graph (s) | total (s) | per registered pair (s) | load | worst rotation (deg) tree / global "
+              "| worst scale (%) tree / global |", "|" + "---|" * 13]
         for r in sorted(tim, key=lambda r: r["n_models"]):
             t = r["timings"]
             L.append(f"| {r['n_models']} | {r['layout']} | {r['n_model_pairs']} | {r['n_pairs_registered']} | "
                      f"{t['views']:.1f} | {t['discovery']:.1f} | {t['pairs']:.1f} | {t['pose_graph']:.2f} | "
-                     f"{t['total']:.1f} | {t['pairs'] / max(r['n_pairs_registered'], 1):.1f} | {r['load_before'][0]:.1f} |")
+                     f"{t['total']:.1f} | {t['pairs'] / max(r['n_pairs_registered'], 1):.1f} | {r['load_before'][0]:.1f} | "
+                     + " | ".join(" / ".join(f"{s * max(e[key][k] for e in r['errors'] if key in e):.3f}"
+                                             for key in ("tree", "final"))
+                                  for k, s in (("rotation_deg", 1), ("scale_rel", 100))) + " |")
         L += ["", "Discovery (SIFT retrieval on the views rendered once per model) is done for every model pair; "
-              "the expensive stages (coarse + photometric refinement) run only for the pairs registered.", ""]
+              "the expensive stages (coarse + photometric refinement) run only for the pairs registered (the "
+              "neighbours, plus pairs that share a small part of the room). Times are wall seconds on a machine "
+              "shared with other jobs (load in its column): compare the per-pair column, not totals across loads.", ""]
     if meta.get("resolved_note"):
         L += ["## Note", "", f"- {meta['resolved_note']}. The as-run values (edge weight = registration "
               "confidence only) are kept in the JSON under `as_run`.", ""]
+    if meta.get("weights"):
+        L += ["## Edge weights (pose-graph stage only, same pairwise registrations)", "",
+              "Over every placed model of the accuracy runs; the shipped weight is marked.", "",
+              "| edge weight | tree mean rot (deg) / trans (%) / scale (%) | tree worst | global mean | global worst | "
+              "global outside targets |", "|---|---|---|---|---|---|"]
+        import photoreg.registration.multi as multi
+
+        for label, tree, glob in meta["weights"]:
+            fmt = lambda E, f: " / ".join(f"{s * f([e[k] for e in E]):.3f}" for k, s in  # noqa: E731
+                                          (("rotation_deg", 1), ("translation_frac", 100), ("scale_rel", 100)))
+            mean = lambda v: sum(v) / len(v)  # noqa: E731
+            mark = " (shipped)" if label.endswith(f"^{multi.WEIGHT_EXPONENT} x inliers") else ""
+            L.append(f"| {label}{mark} | {fmt(tree, mean)} | {fmt(tree, max)} | {fmt(glob, mean)} | {fmt(glob, max)} | "
+                     f"{sum(not _within(e) for e in glob)} of {len(glob)} |")
+        L.append("")
     missing = meta.get("missing")
     if missing:
         L += ["## Not run", "", *[f"- {m}" for m in missing], ""]
@@ -203,13 +253,14 @@ def main():
     if args.resolve:
         for r in rows:
             resolve_row(r)
+        doc["weights"] = [[label, tree, glob] for label, tree, glob in compare_weights(rows)]
         doc["resolved_note"] = ("pose-graph stage re-solved with the current code from the recorded pairwise "
                                 "registrations (python benchmarks/multi.py --resolve)")
         jpath.write_text(json.dumps(doc, indent=1, default=float))
         args.report_only = True
     if args.report_only:
         report(rows, mpath, {**doc.get("meta", meta), "missing": doc.get("missing"),
-                             "resolved_note": doc.get("resolved_note")})
+                             "resolved_note": doc.get("resolved_note"), "weights": doc.get("weights")})
         return
     seeds = [int(s) for s in args.seeds.split(",")]
     plan = []

@@ -134,12 +134,16 @@ def _promising(candidates: list[dict], retrieval: str, mc: MultiConfig) -> list[
 
 def edge_weight(edge: dict) -> float:
     """An edge's weight in the spanning tree (maximum weight) and the pose graph: the registration's
-    confidence x overlap_fraction^2 x min(1, coarse inliers / 150). The confidence saturates at 1 for
+    confidence x overlap_fraction^4 x min(1, coarse inliers / 150). The confidence saturates at 1 for
     most pairs that register; pairs that overlap less (fewer pixels compared photometrically, fewer
-    keypoint inliers) give measurably less accurate transforms on the demo (benchmarks/results/multi.md),
-    so they should neither be chosen for the tree over a better edge nor pull the optimum as hard."""
-    return float(edge["confidence"] * min(1.0, max(edge["overlap_fraction"], 0.0)) ** 2
+    keypoint inliers) give measurably less accurate transforms on the demo, so they should neither be
+    chosen for the tree over a better edge nor pull the optimum as hard. The exponent was chosen on
+    the demo benchmark runs (benchmarks/results/multi.md compares confidence only, ^2, ^4, ^8)."""
+    return float(edge["confidence"] * min(1.0, max(edge["overlap_fraction"], 0.0)) ** WEIGHT_EXPONENT
                  * min(1.0, edge["coarse_inliers"] / 150.0))
+
+
+WEIGHT_EXPONENT = 4
 
 
 def _edge_summary(i, j, r: RegistrationResult) -> dict:
