@@ -25,7 +25,16 @@ from .io import load_model, read_cameras, save_model, write_cameras_json
 from .registration.pipeline import RegistrationConfig, RegistrationResult, register
 from .registration.multi import MultiConfig, MultiRegistrationResult, register_many
 
-__all__ = [
+
+
+def train(*args, **kwargs):
+    """Train a 3DGS model from posed images: see :func:`photoreg.training.train`."""
+    from .training import train as _train
+
+    return _train(*args, **kwargs)
+
+
+__all__ = ["train", 
     "Camera", "GaussianModel", "InputError", "ModelsLeftOut", "MultiConfig", "MultiRegistrationResult",
     "PhotoregError", "RegistrationConfig", "RegistrationFailed", "RegistrationResult", "RenderOutput", "Sim3",
     "load_model", "read_cameras", "register", "register_many", "render", "save_model", "transform_model", "umeyama",

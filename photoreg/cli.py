@@ -233,7 +233,9 @@ def _extra_commands():
     """Commands defined next to the features they drive (registration, demo)."""
     from .io.commands import add_commands as add_io_commands  # convert
 
-    cmds = [add_io_commands]
+    from .training.commands import add_commands as add_train_commands  # train
+
+    cmds = [add_io_commands, add_train_commands]
     try:
         from .registration.commands import add_commands
 
