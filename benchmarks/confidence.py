@@ -140,6 +140,7 @@ def main():
     ap.add_argument("--positives", type=int, default=20)
     ap.add_argument("--negatives", type=int, default=20)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "confidence"))
+    ap.add_argument("--resume", action="store_true", help="keep the runs already in OUT.json, run only the rest")
     args = ap.parse_args()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -151,8 +152,13 @@ def main():
             kind, cams = NEGATIVE_KINDS[i % len(NEGATIVE_KINDS)]
             jobs.append((kind, 200 + i, None, cams))
     runs = []
+    if args.resume and out.with_suffix(".json").exists():
+        runs = json.loads(out.with_suffix(".json").read_text())
+    done = {(r["kind"], r["seed"], r["overlap"], r["with_cameras"]) for r in runs}
     threshold = RegistrationConfig().min_confidence
     for job in jobs:
+        if job in done:
+            continue
         row = _run_one(*job)
         runs.append(row)
         print(f"{row['set']:8s} seed {row['seed']} {job[0]} {job[2] or ''} cams={job[3]}: success={row['success']} "

@@ -96,6 +96,7 @@ def _previous_refine():
                          capture_output=True, text=True, check=True).stdout
     mod = types.ModuleType("photoreg.registration._refine_previous")
     mod.__package__ = "photoreg.registration"
+    sys.modules[mod.__name__] = mod  # dataclasses look their module up there
     exec(compile(src, f"refine.py@{PREVIOUS_REFINEMENT}", "exec"), mod.__dict__)
     return mod.refine
 
