@@ -381,3 +381,53 @@ def test_real_fox_transforms():
         uv, z = c.project(target)
         assert z.item() > 1.0
         assert 0 < uv[0, 0] < c.width and 0 < uv[0, 1] < c.height
+
+
+# ------------------------------------------------------------------------------------------
+# nerfstudio output directory (dataparser_transforms.json + config.yml)
+# ------------------------------------------------------------------------------------------
+def test_nerfstudio_output_puts_cameras_in_the_exported_frame(tmp_path, monkeypatch):
+    from photoreg.geometry.rotation import rotvec_to_matrix
+
+    data_dir = tmp_path / "data" / "scene"
+    data_dir.mkdir(parents=True)
+    frames = [{"file_path": "images/a.png", "transform_matrix": GL},
+              {"file_path": "images/b.png", "transform_matrix": [[0, 0, 1, 3], [0, 1, 0, 0], [-1, 0, 0, 1],
+                                                                  [0, 0, 0, 1]]}]
+    (data_dir / "transforms.json").write_text(json.dumps(
+        {"fl_x": 100.0, "fl_y": 100.0, "cx": 100.0, "cy": 50.0, "w": 200, "h": 100, "frames": frames}))
+    R = rotvec_to_matrix(torch.tensor([0.3, -0.5, 0.2], dtype=torch.float64)).numpy()
+    b, s = np.array([0.5, -1.0, 2.0]), 0.37
+    out = tmp_path / "outputs" / "scene" / "splatfacto" / "2026-01-01_000000"
+    out.mkdir(parents=True)
+    (out / "dataparser_transforms.json").write_text(json.dumps(
+        {"transform": np.hstack([R, b[:, None]]).tolist(), "scale": s}))
+    # the shape of nerfstudio's config.yml around the data path (relative to where ns-train ran)
+    (out / "config.yml").write_text(
+        "!!python/object:nerfstudio.engine.trainer.TrainerConfig\n"
+        "pipeline: !!python/object:nerfstudio.pipelines.base_pipeline.VanillaPipelineConfig\n"
+        "  datamanager: !!python/object:nerfstudio.data.datamanagers.full_images_datamanager.Config\n"
+        "    data: &id001 !!python/object/apply:pathlib.PosixPath\n"
+        "    - data\n"
+        "    - scene\n"
+        "    dataparser: !!python/object:nerfstudio.data.dataparsers.nerfstudio_dataparser.Config\n"
+        "      data: *id001\n")
+    monkeypatch.chdir(tmp_path / "outputs" / "scene")  # not where ns-train ran: found via the run's ancestors
+    original = read_cameras(data_dir / "transforms.json")
+    for spec in (out, out / "dataparser_transforms.json"):
+        cams = read_cameras(spec)
+        assert [c.name for c in cams] == [c.name for c in original]
+        g = np.random.default_rng(0)
+        for c0, c1 in zip(original, cams):
+            # a point in front of the camera, and where it is in nerfstudio's frame: x' = s (R x + b)
+            centre = -c0.R.numpy().T @ c0.t.numpy()
+            x = centre + c0.R.numpy().T @ np.array([g.uniform(-0.5, 0.5), g.uniform(-0.3, 0.3), 4.0])
+            xs = s * (R @ x + b)
+            p0 = c0.R.numpy() @ x + c0.t.numpy()
+            p1 = c1.R.numpy() @ xs + c1.t.numpy()
+            np.testing.assert_allclose(p1, s * p0, atol=1e-9)  # same image point, depth scaled by s
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "dataparser_transforms.json").write_text(json.dumps({"transform": [[1, 0, 0, 0]], "scale": 1.0}))
+    with pytest.raises(InputError, match="dataparser_transforms.json"):
+        read_cameras(bad)

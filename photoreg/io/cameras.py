@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ from ..errors import InputError
 from .safe import atomic_write
 
 __all__ = [
-    "read_cameras", "write_cameras_json", "read_inria_cameras", "read_transforms_json",
+    "read_cameras", "write_cameras_json", "read_inria_cameras", "read_transforms_json", "read_nerfstudio_output",
     "read_colmap_model", "read_colmap_cameras_bin", "read_colmap_cameras_txt",
     "read_colmap_images_bin", "read_colmap_images_txt", "read_colmap_points3d",
     "ColmapCamera", "ColmapImage",
@@ -621,12 +622,76 @@ def read_colmap_points3d(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------------------------
+# nerfstudio output directories
+# --------------------------------------------------------------------------------------------
+_NS_DATA = re.compile(r"^(\s*)data:\s*(?:&\S+\s*)?!!python/object/apply:pathlib\.\w*Path\s*\n((?:\1- .*\n)+)",
+                      re.MULTILINE)
+
+
+def _nerfstudio_data_path(out_dir: Path) -> Path:
+    """transforms.json of the data a nerfstudio run trained on (config.yml's `data:` path)."""
+    cfg = out_dir / "config.yml"
+    if not cfg.is_file():
+        if (out_dir / "transforms.json").is_file():  # copied beside dataparser_transforms.json by the user
+            return out_dir / "transforms.json"
+        raise InputError(out_dir, "nerfstudio output without config.yml or transforms.json: copy the data's "
+                                  "transforms.json beside dataparser_transforms.json")
+    try:
+        m = _NS_DATA.search(cfg.read_text(encoding="utf-8", errors="replace") + "\n")
+    except OSError as e:
+        raise InputError(cfg, f"cannot read: {e.strerror or e}") from None
+    if m is None:
+        raise InputError(cfg, "no 'data:' path in this nerfstudio config")
+    parts = [line.strip()[2:].strip().strip("'\"") for line in m.group(2).splitlines() if line.strip()]
+    data = Path(*parts)
+    # relative paths are relative to where ns-train ran: outputs/<experiment>/<method>/<timestamp>/
+    candidates = [data] if data.is_absolute() else [Path.cwd() / data] + [a / data for a in out_dir.resolve().parents]
+    for c in candidates:
+        t = c / "transforms.json" if c.is_dir() else c
+        if t.is_file() and t.suffix.lower() == ".json":
+            return t
+    raise InputError(cfg, f"the data it names ({data}) has no transforms.json here")
+
+
+def read_nerfstudio_output(path) -> list[Camera]:
+    """Cameras of a nerfstudio run in the frame of the model it exports (ns-export gaussian-splat).
+
+    nerfstudio trains in a normalised frame x' = scale * (T x) (dataparser_transforms.json: 3x4
+    `transform` T, `scale`); the exported splat is in that frame, transforms.json in the original."""
+    from ..geometry.sim3 import Sim3
+
+    p = Path(path)
+    out_dir = p if p.is_dir() else p.parent
+    dp_path = p if p.is_file() else out_dir / "dataparser_transforms.json"
+    dp = _load_json(dp_path)
+    if not isinstance(dp, dict) or "transform" not in dp or "scale" not in dp:
+        raise InputError(dp_path, "expected nerfstudio's {'transform': 3x4, 'scale': s}")
+    try:
+        T = np.array(dp["transform"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(dp_path, "'transform' must be a 3x4 (or 4x4) matrix of numbers") from None
+    if T.shape not in ((3, 4), (4, 4)) or not np.isfinite(T).all():
+        raise InputError(dp_path, f"'transform' must be a finite 3x4 (or 4x4) matrix, got shape {T.shape}")
+    scale = _number(dp_path, "dataparser", dp["scale"], "scale")
+    if scale <= 0:
+        raise InputError(dp_path, f"'scale' must be positive, got {scale}")
+    _check_rotation(dp_path, "dataparser", T[:3, :3], "transform rotation")
+    cams = read_cameras(_nerfstudio_data_path(out_dir))
+    S = Sim3(torch.tensor(scale, dtype=torch.float64), torch.from_numpy(T[:3, :3].copy()),
+             torch.from_numpy(scale * T[:3, 3]))
+    return [S.apply_to_camera(c) for c in cams]
+
+
+# --------------------------------------------------------------------------------------------
 # auto-detection
 # --------------------------------------------------------------------------------------------
 def read_cameras(path) -> list[Camera]:
-    """Cameras from an INRIA cameras.json, a transforms.json or a COLMAP model (auto-detected)."""
+    """Cameras from an INRIA cameras.json, a transforms.json, a COLMAP model or a nerfstudio output
+    directory (auto-detected)."""
     p = Path(path)
     if p.is_dir():
+        if (p / "dataparser_transforms.json").is_file():
+            return read_nerfstudio_output(p)
         if _find_colmap(p) is not None:
             return read_colmap_model(p)
         for name in ("cameras.json", "transforms.json"):
@@ -643,6 +708,8 @@ def read_cameras(path) -> list[Camera]:
             return _inria_cameras(p, data)
         if isinstance(data, dict) and "frames" in data:
             return _transforms_cameras(p, data)
+        if isinstance(data, dict) and "transform" in data and "scale" in data:
+            return read_nerfstudio_output(p)
         raise InputError(p, "unknown camera JSON format (expected an INRIA cameras.json list or "
                             "a transforms.json object with 'frames')")
     if p.suffix.lower() in (".bin", ".txt") and p.stem.lower() in ("cameras", "images"):
