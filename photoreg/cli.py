@@ -75,11 +75,15 @@ def _warn(lines) -> None:
 def cmd_info(args) -> int:
     from .io import load_model
     from .io.validate import check_model
+    from .progress import StepBar
     from .stats import format_stats, model_stats
 
-    model = load_model(args.model)
-    stats = model_stats(model)
-    check = check_model(model, args.model)
+    with StepBar(["reading", "statistics"], not args.quiet) as bar:
+        model = load_model(args.model)
+        bar.advance()
+        stats = model_stats(model)
+        check = check_model(model, args.model)
+        bar.advance()
     stats["validation"] = check.to_dict()
     text = format_stats(stats)
     if check.dropped:
@@ -109,10 +113,18 @@ def cmd_transform(args) -> int:
     out = check_output(args.output, [args.input], args.overwrite)
     from .geometry.transform import transform_model
     from .io.validate import clean_model
+    from .progress import StepBar
 
-    model, check = clean_model(load_model(args.input), args.input)
+    with StepBar(["reading", "checking", "transforming", "writing"], not args.quiet) as bar:
+        model = load_model(args.input)
+        bar.advance()
+        model, check = clean_model(model, args.input)
+        bar.advance()
+        model = transform_model(model, T, inplace=True)  # in place: one copy of the model in memory
+        bar.advance()
+        save_model(model, out)
+        bar.advance()
     _warn(check.messages())
-    save_model(transform_model(model, T, inplace=True), out)  # in place: one copy of the model in memory
     _print(args, f"wrote {out} ({len(model)} Gaussians, {T})", {"output": str(out), **T.to_dict()})
     return 0
 
@@ -198,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("info", help="summarise a model file")
     s.add_argument("model")
     s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_info)
 
     s = sub.add_parser("transform", help="apply a similarity transform x' = S R x + T to a model")
@@ -209,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix", help='JSON file with a 4x4 "matrix" (upper 3x3 = s*R)')
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_transform)
 
     s = sub.add_parser("render", help="render a model from one of its cameras")

@@ -792,3 +792,39 @@ def test_single_atomic_implementation():
 
     assert ply.atomic_write is safe.atomic_write
     assert cameras.atomic_write is safe.atomic_write
+
+
+class _Terminal:
+    """A stderr that says it is a terminal (progress bars draw only on one)."""
+
+    def __init__(self):
+        self.parts = []
+
+    def write(self, text):
+        self.parts.append(text)
+        return len(text)
+
+    def flush(self):
+        pass
+
+    def isatty(self):
+        return True
+
+    def text(self):
+        return "".join(self.parts)
+
+
+@pytest.mark.parametrize("argv", [["info", "{m}"], ["transform", "{m}", "{o}.ply", "--scale", "2"],
+                                  ["convert", "{m}", "{o}.splat"]])
+def test_progress_on_a_terminal_names_the_steps_and_quiet_turns_it_off(model_ply, tmp_path, monkeypatch, argv):
+    def run(extra, tag):
+        term = _Terminal()
+        monkeypatch.setattr(sys, "stderr", term)
+        args = [a.format(m=model_ply, o=tmp_path / tag) for a in argv] + extra
+        assert cli.main(args) == 0
+        monkeypatch.undo()
+        return term.text()
+
+    shown = run([], "bar")
+    assert "[photoreg] reading" in shown
+    assert run(["--quiet"], "quiet") == ""

@@ -27,8 +27,13 @@ def cmd_convert(args) -> int:
 
     ext = _out_ext(args.output)
     out = check_output(args.output, [args.input], args.overwrite)
-    model = load_model(args.input)
-    save_model(model, out)
+    from ..progress import StepBar
+
+    with StepBar(["reading", "writing"], not args.quiet) as bar:
+        model = load_model(args.input)
+        bar.advance()
+        save_model(model, out)
+        bar.advance()
     degree_out = 0 if ext == ".splat" else model.sh_degree
     payload = {"input": str(args.input), "output": str(out), "format": ext, "gaussians": len(model),
                "sh_degree_in": model.sh_degree, "sh_degree_out": degree_out,
@@ -48,4 +53,5 @@ def add_commands(sub) -> None:
     s.add_argument("output", help="output model file (.ply, .splat, .spz)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_convert)
