@@ -236,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--near", type=float, default=0.01)
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="accepted for symmetry: one render shows no progress")
     s.set_defaults(func=cmd_render)
 
     for register in _extra_commands():
