@@ -17,8 +17,9 @@ models are the "trained" models; the truth is known; held-out cameras are the de
 reference images renders of the full scene, upper bound = A and B fused with the true transform).
 
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
-same files; the fused model concat(A, T(B)) is evaluated on the held-out images (PSNR, SSIM; LPIPS
-n/a: no backbone weights here). "success" = within 2 deg, 2 % of the extent, 2 % scale of the truth.
+same files; each method's transform T is fused as photoreg fuses models that come with cameras
+(visibility fusion, registration/fuse.py) and, as the paper did, by concatenating A and T(B); both
+are evaluated on the held-out images (PSNR, SSIM; LPIPS n/a: no backbone weights here). "success" = within 2 deg, 2 % of the extent, 2 % scale of the truth.
 
 Writes benchmarks/results/paper_table.json and .md.
 """
@@ -47,6 +48,7 @@ from photoreg.camera import Camera
 from photoreg.eval.metrics import psnr, ssim, transform_errors
 from photoreg.geometry.sim3 import Sim3, umeyama
 from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
+from photoreg.registration.fuse import fuse
 from photoreg.model import GaussianModel
 from photoreg.rendering import render
 
@@ -311,7 +313,17 @@ def image_metrics(model: GaussianModel, cameras, images) -> dict:
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss))}
 
 
-def evaluate_row(row_id, a, b, truth: Sim3, test_cams, test_imgs, extent, methods, run_dir, timeout, log) -> list:
+def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
+    """Held-out metrics of A and T(B) merged as photoreg writes them when both models' cameras are
+    known (visibility fusion), and stacked (concatenation, the paper's fusion)."""
+    pair, transforms = [a, b], [Sim3.identity(), T]
+    vis = image_metrics(fuse(pair, transforms, mode="visibility", cameras=[cams_a, cams_b]), test_cams, test_imgs)
+    cat = image_metrics(fuse(pair, transforms, mode="concat"), test_cams, test_imgs)
+    return {**vis, "psnr_concat": cat["psnr"], "ssim_concat": cat["ssim"]}
+
+
+def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs, extent, methods, run_dir, timeout,
+                 log) -> list:
     run_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for name in methods:
@@ -329,8 +341,8 @@ def evaluate_row(row_id, a, b, truth: Sim3, test_cams, test_imgs, extent, method
                 err = transform_errors(T, truth, b.means, extent)
                 row.update(err)
                 row["success"] = row["status"] == "ok" and all(err[k] < v for k, v in SUCCESS.items())
-                fused = GaussianModel.concatenate([a, T.apply_to_model(b).with_sh_degree(a.sh_degree)])
-                row.update(image_metrics(fused, test_cams, test_imgs))
+                row["matrix"] = T.matrix().tolist()
+                row.update(fused_metrics(a, b, T, cams_a, cams_b, test_cams, test_imgs))
         else:
             row["success"] = False
             if row["status"] == "ok":
@@ -393,13 +405,13 @@ def real_scene_rows(scene: str, methods, args, log) -> tuple[list, dict]:
         cams_b = [G.apply_to_camera(data.cameras[i]) for i in sp[f"B_{level}"]]
         cams_a = [data.cameras[i] for i in sp["A"]]
         truth = G.inverse()
-        true_fused = GaussianModel.concatenate([model_a, model_b])
-        info[f"true_transform_fusion_{level}"] = image_metrics(true_fused, test_cams, test_imgs)
+        info[f"true_transform_fusion_{level}"] = fused_metrics(model_a, b_moved, truth, cams_a, cams_b, test_cams,
+                                                                test_imgs)
         run_dir = CACHE / "runs" / f"{scene}_{level}"
         write_run_inputs(run_dir, model_a, b_moved, cams_a, cams_b)
         row_id = {"scene": scene, "overlap": level, "random_scale": s}
-        rows += evaluate_row(row_id, model_a, b_moved, truth, test_cams, test_imgs, cam_extent, methods, run_dir,
-                             args.timeout, log)
+        rows += evaluate_row(row_id, model_a, b_moved, truth, cams_a, cams_b, test_cams, test_imgs, cam_extent, methods,
+                             run_dir, args.timeout, log)
     return rows, info
 
 
@@ -413,15 +425,15 @@ def demo_rows(overlaps, methods, args, log, n_gaussians=40000, width=256) -> tup
         with torch.no_grad():
             test_imgs = [render(d["scene"], c, backend="numba").rgb for c in test_cams]
         extent = float(d["meta"]["extent"])
-        true_fused = GaussianModel.concatenate([d["model_a"], d["truth"].apply_to_model(d["model_b"])])
-        info[f"overlap_{ov}"] = {"upper_bound_true_transform_fusion": image_metrics(true_fused, test_cams, test_imgs),
+        true_fused = fused_metrics(d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams, test_imgs)
+        info[f"overlap_{ov}"] = {"upper_bound_true_transform_fusion": true_fused,
                                  "A_alone": image_metrics(d["model_a"], test_cams, test_imgs),
                                  "gaussians": [len(d["model_a"]), len(d["model_b"])]}
         run_dir = CACHE / "runs" / f"demo_{ov}_{n_gaussians}_{width}"
         write_run_inputs(run_dir, d["model_a"], d["model_b"], d["cams_a"], d["cams_b"])
         row_id = {"scene": "demo", "overlap": ov}
-        rows += evaluate_row(row_id, d["model_a"], d["model_b"], d["truth"], test_cams, test_imgs, extent, methods,
-                             run_dir, args.timeout, log)
+        rows += evaluate_row(row_id, d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams,
+                             test_imgs, extent, methods, run_dir, args.timeout, log)
     return rows, info
 
 
@@ -433,13 +445,13 @@ def _f(x, fmt):
 
 
 def markdown(rows, infos, machine) -> str:
-    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | rot (deg) | trans (% ext) | scale (%) | success | "
-             "wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | rot (deg) | trans (% ext) | scale (%) | "
+             "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
-            f"{r.get('lpips', 'n/a')} | {_f(r.get('rotation_deg'), '.3f')} | "
+            f"{r.get('lpips', 'n/a')} | {_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
             f"{'yes' if r.get('success') else 'no'} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "

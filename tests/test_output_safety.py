@@ -270,3 +270,37 @@ def test_empty_or_tiny_model_is_bad_input_for_register(tmp_path, capsys, stub, n
     assert str(a) in line and ("no Gaussians" in line if n == 0 else "at least 10" in line)
     rc, out, err = _run(capsys, "info", a)  # a well-formed file: info describes it
     assert rc == 0, err
+
+
+def test_register_fuses_by_visibility_when_both_cameras_are_given(pair, tmp_path, capsys, stub):
+    from photoreg.camera import Camera
+    from photoreg.io import write_cameras_json
+    from photoreg.registration.fuse import fuse
+
+    a, b = pair
+    cams = [Camera.look_at((x, 0.0, 4.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=64, height=64) for x in (-1, 0, 1)]
+    ca, cb = tmp_path / "ca.json", tmp_path / "cb.json"
+    write_cameras_json(cams, ca)
+    write_cameras_json(cams[1:], cb)
+    out = tmp_path / "out"
+    rc, _, err = _run(capsys, "register", a, b, "--cameras-a", ca, "--cameras-b", cb, "-o", out, "--quiet")
+    assert rc == 0, err
+    doc = json.loads((out / "registration.json").read_text())
+    fused = load_model(out / "fused.ply")
+    assert doc["fusion"] == {"mode": "visibility", "gaussians": [60, 60], "fused_gaussians": len(fused)}
+    from photoreg.io import read_cameras
+
+    expect = fuse([load_model(a), load_model(b)], [Sim3.identity(), TRUTH], mode="visibility",
+                  cameras=[read_cameras(ca), read_cameras(cb)])
+    torch.testing.assert_close(fused.means, expect.means, atol=1e-5, rtol=1e-5)
+    # --fuse concat keeps every Gaussian; visibility without cameras is refused before any work
+    rc, _, err = _run(capsys, "register", a, b, "--cameras-a", ca, "--cameras-b", cb, "-o", out, "--quiet",
+                      "--overwrite", "--fuse", "concat")
+    assert rc == 0 and len(load_model(out / "fused.ply")) == 120
+    before = _listing(out)
+    n_calls = len(stub["seen"])
+    rc, _, err = _run(capsys, "register", a, b, "--cameras-a", ca, "-o", out, "--quiet", "--overwrite",
+                      "--fuse", "visibility")
+    assert rc == 2 and len(stub["seen"]) == n_calls and _listing(out) == before
+    (line,) = _errors(err)
+    assert "--cameras-b" in line

@@ -41,7 +41,7 @@ def test_smoke_run(tmp_path, monkeypatch):
     rows = {r["method"]: r for r in data["rows"]}
     assert set(rows) == {"photoreg_no_refine", "icp_from_coarse", "icp_identity"}
     p = rows["photoreg_no_refine"]
-    assert p["status"] == "ok" and p["success"] and p["rotation_deg"] < 2.0 and p["psnr"] > 15
+    assert p["status"] == "ok" and p["success"] and p["rotation_deg"] < 2.0 and p["psnr"] > 15 and p["psnr_concat"] > 15
     assert all(r["lpips"] == "n/a" for r in rows.values())
     for name in ("icp_from_coarse", "icp_identity"):  # run, or say why not (open3d-cpu is optional)
         assert rows[name]["status"] == "ok" or rows[name]["status"].startswith("not available here")

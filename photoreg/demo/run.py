@@ -10,6 +10,7 @@ import torch
 
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
+from ..registration.fuse import fuse
 from ..rendering import render
 from .scene import make_partial_model, make_room, make_trajectories, random_sim3
 
@@ -61,11 +62,15 @@ def run_demo(overlap: float = 0.5, seed: int = 0, config=None, n_gaussians: int 
         coarse = result.stages["coarse"]["transform"]
         if coarse is not None:
             errors["coarse"] = transform_errors(Sim3.from_matrix(coarse["matrix"]), d["truth"], d["model_b"].means, extent)
-    fused = result.fuse(d["model_a"], d["model_b"]) if result.transform is not None else None
+    cameras = (d["cams_a"], d["cams_b"])
+    fused = result.fuse(d["model_a"], d["model_b"], cameras=cameras) if result.transform is not None else None
     if evaluate_psnr and fused is not None:
-        truth_fused = GaussianModel.concatenate([d["model_a"], d["truth"].apply_to_model(d["model_b"])])
+        pair, truth = [d["model_a"], d["model_b"]], [Sim3.identity(), d["truth"]]
+        truth_fused = fuse(pair, truth, mode="visibility", cameras=list(cameras))
         errors["psnr_fused"] = heldout_psnr(fused, d["scene"], d["cams_test"])
         errors["psnr_fused_with_true_transform"] = heldout_psnr(truth_fused, d["scene"], d["cams_test"])
+        errors["psnr_concat"] = heldout_psnr(fuse(pair, [Sim3.identity(), result.transform]), d["scene"], d["cams_test"])
+        errors["psnr_concat_with_true_transform"] = heldout_psnr(fuse(pair, truth), d["scene"], d["cams_test"])
     return {"data": d, "result": result, "errors": errors, "fused": fused, "generation_s": t_gen,
             "truth": d["truth"]}
 
@@ -81,9 +86,11 @@ def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> di
     save_model(d["model_b"], outdir / "model_b.ply")
     write_cameras_json(d["cams_a"], outdir / "cameras_a.json")
     write_cameras_json(d["cams_b"], outdir / "cameras_b.json")
+    doc = registration_json(["model_a.ply", "model_b.ply"], result)
     if out["fused"] is not None:
         save_model(out["fused"], outdir / "fused.ply")
-    doc = registration_json(["model_a.ply", "model_b.ply"], result)
+        doc["fusion"] = {"mode": "visibility", "gaussians": [len(d["model_a"]), len(d["model_b"])],
+                         "fused_gaussians": len(out["fused"])}
     doc["demo"] = {"overlap": overlap, "seed": seed, "truth": out["truth"].to_dict(), "errors": out["errors"],
                    "generation_s": out["generation_s"], "extent": float(d["meta"]["extent"])}
     write_json(outdir / "registration.json", doc)

@@ -118,7 +118,7 @@ class Sim3:
         }
 
     def __repr__(self) -> str:
-        ang = float(np.degrees(matrix_to_rotvec(self.R.detach()).norm()))
+        ang = math.degrees(float(matrix_to_rotvec(self.R.detach()).norm()))
         t = self.t.detach().tolist()
         return f"Sim3(scale={float(self.scale):.6g}, angle={ang:.4f} deg, t=({t[0]:.4g}, {t[1]:.4g}, {t[2]:.4g}))"
 

@@ -65,6 +65,7 @@ def _config(args):
 
 def cmd_register(args) -> int:
     from ..io import read_cameras
+    from .fuse import fusion_mode
     from .pipeline import register
 
     if len(args.models) != 2 or getattr(args, "cameras", None):  # any number of models: multi_commands.py
@@ -75,6 +76,9 @@ def cmd_register(args) -> int:
     a, b, checks, notes = load_for_registration(args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
     cams_b = read_cameras(args.cameras_b) if args.cameras_b else None
+    mode = fusion_mode(args.fuse, (cams_a, cams_b))
+    if mode == "visibility" and not (cams_a and cams_b):
+        raise InputError(None, "--fuse visibility needs --cameras-a and --cameras-b (the cameras each model was built from)")
     config = _config(args)
     result = register(a, b, cams_a, cams_b, config=config)
     doc = registration_json([Path(p).name for p in args.models], result)
@@ -85,7 +89,8 @@ def cmd_register(args) -> int:
         doc["notes"] = notes
     fused = None
     if result.success or (args.force and result.transform is not None):
-        fused = result.fuse(a, b, mode=args.fuse)
+        fused = result.fuse(a, b, mode=mode, cameras=(cams_a, cams_b))
+        doc["fusion"] = {"mode": mode, "gaussians": [len(a), len(b)], "fused_gaussians": len(fused)}
     _write_outputs(outdir, doc, fused)
     if args.report:
         from ..report import write_report
@@ -235,8 +240,10 @@ def add_commands(sub) -> None:
     s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
     s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP)")
     s.add_argument("--cameras-b", help="cameras of the second model")
-    s.add_argument("--fuse", choices=["concat", "resolve"], default="concat",
-                   help="stack both models, or keep the better-observed model in overlapping regions")
+    s.add_argument("--fuse", choices=["auto", "visibility", "concat", "resolve"], default="auto",
+                   help="visibility: drop the Gaussians the other model's cameras contradict (needs both models' "
+                        "cameras; the default when they are given); concat: stack both models (the default "
+                        "without cameras); resolve: per voxel, keep the model with the smaller Gaussians")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
     s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
     s.add_argument("--retrieval", choices=["sift", "dinov2"])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -9,7 +11,17 @@ from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
 from ..model import GaussianModel
 
-FUSE_MODES = ("concat", "resolve")
+FUSE_MODES = ("visibility", "concat", "resolve")
+VISIBILITY_MARGIN = 0.1  # depth tolerance, relative; chosen on the demo scene (benchmarks/results/fusion.md)
+MAX_VISIBILITY_CAMERAS = 64  # per model, evenly spaced through its list
+VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface renders
+
+
+def fusion_mode(mode: str, cameras) -> str:
+    """"auto" -> "visibility" when every model came with cameras, else "concat"."""
+    if mode != "auto":
+        return mode
+    return "visibility" if cameras is not None and all(c for c in cameras) else "concat"
 
 
 def common_sh_degree(models: list[GaussianModel]) -> int:
@@ -17,10 +29,13 @@ def common_sh_degree(models: list[GaussianModel]) -> int:
 
 
 def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "concat",
-         voxel: float | None = None) -> GaussianModel:
+         cameras: list | None = None, voxel: float | None = None, margin: float = VISIBILITY_MARGIN,
+         backend: str = "auto") -> GaussianModel:
     """Transform models[i] by transforms[i] (into the first model's frame) and merge.
 
-    mode="concat" stacks every Gaussian. mode="resolve" splits space into voxels and, where several
+    mode="concat" stacks every Gaussian. mode="visibility" needs cameras[i], the cameras model i was
+    built from (in its own frame), and drops the Gaussians the other models' cameras contradict (see
+    visibility_keep). mode="resolve" splits space into voxels and, where several
     models have Gaussians in a voxel, keeps only the model that reconstructed it at the finest scale
     (its Gaussians there are smallest: it saw that region closer or from more views).
     SH is truncated to the lowest degree among the models.
@@ -29,6 +44,12 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
         raise ValueError(f"unknown fusion mode {mode!r} (choose from {', '.join(FUSE_MODES)})")
     degree = common_sh_degree(models)
     placed = [transform_model(m.detach(), T.detach()).with_sh_degree(degree) for m, T in zip(models, transforms)]
+    if mode == "visibility" and len(placed) > 1:
+        if cameras is None or len(cameras) != len(models) or any(not c for c in cameras):
+            raise ValueError("visibility fusion needs every model's cameras")
+        placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
+        keep = visibility_keep(placed, placed_cams, margin=margin, backend=backend)
+        placed = [m.subset(k) for m, k in zip(placed, keep)]
     if mode == "resolve" and len(placed) > 1:
         placed = _resolve_overlap(placed, voxel)
     return GaussianModel.concatenate(placed)
@@ -61,3 +82,68 @@ def _resolve_overlap(models: list[GaussianModel], voxel: float | None) -> list[G
         out.append(m.subset(torch.from_numpy(keep[start:start + len(m)])))
         start += len(m)
     return out
+
+
+def _surface_votes(means: torch.Tensor, sizes: torch.Tensor, surfaces: list, margin: float):
+    """Over one model's views (camera, rendered depth, alpha): per point, the views where it is
+    visible (not behind the surface), where it lies on the surface, and where it lies in the free
+    space in front of the surface. Pixels the model left empty (alpha < 0.5) say nothing."""
+    visible = torch.zeros(len(means), dtype=torch.int32)
+    on_surface = torch.zeros_like(visible)
+    in_front = torch.zeros_like(visible)
+    seen = torch.zeros_like(visible)
+    for cam, depth, alpha in surfaces:
+        uv, z = cam.project(means)
+        u, v = uv[:, 0].floor(), uv[:, 1].floor()
+        inside = (z > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+        idx = inside.nonzero().squeeze(1)
+        ui, vi = u[idx].long(), v[idx].long()
+        d, a = depth[vi, ui], alpha[vi, ui]
+        zz = z[idx]
+        tol = margin * d + 2.0 * sizes[idx]
+        has = a > 0.5
+        idx, zz, d, tol = idx[has], zz[has], d[has], tol[has]
+        seen[idx] += 1
+        visible[idx[zz <= d + tol]] += 1
+        on_surface[idx[(zz - d).abs() <= tol]] += 1
+        in_front[idx[zz < d - tol]] += 1
+    return visible, on_surface, in_front, seen
+
+
+def visibility_keep(models: list[GaussianModel], cameras: list[list], *, margin: float = VISIBILITY_MARGIN,
+                    backend: str = "auto") -> list[torch.Tensor]:
+    """Which Gaussians of each model (all in one frame, cameras[i] model i's own) to keep when fusing.
+
+    Each model is trusted where its own cameras looked: its render from those cameras fits the
+    images it was trained on, so its surface there is evidence. A Gaussian of model i is dropped
+    when (a) another model's cameras see through it: it lies in front of that model's surface
+    (free space) in at least one of its views and 5 % of those that see it, or (b) another model
+    has the same surface and saw it from more of its cameras than model i saw the Gaussian:
+    the better-observed reconstruction of a region wins. Concatenation keeps both, and each
+    partial model's guesses about the regions it barely saw cover the other's good ones."""
+    from ..rendering import render
+
+    surfaces = []
+    for model, cams in zip(models, cameras):
+        step = max(1, math.ceil(len(cams) / MAX_VISIBILITY_CAMERAS))
+        views = []
+        for cam in cams[::step]:
+            cam = cam.resized(min(VISIBILITY_WIDTH, cam.width))
+            with torch.no_grad():
+                out = render(model, cam, backend=backend)
+            views.append((cam, out.depth.double(), out.alpha.double()))
+        surfaces.append(views)
+    keep = []
+    for i, model in enumerate(models):
+        mu = model.means.detach().double()
+        size = torch.exp(model.log_scales.detach().double()).max(dim=1).values
+        own_visible, _, _, _ = _surface_votes(mu, size, surfaces[i], margin)
+        drop = torch.zeros(len(model), dtype=torch.bool)
+        for j in range(len(models)):
+            if j == i:
+                continue
+            _, same, front, seen = _surface_votes(mu, size, surfaces[j], margin)
+            drop |= (front >= 1) & (front >= 0.05 * seen)
+            drop |= same > own_visible
+        keep.append(~drop)
+    return keep

@@ -20,7 +20,7 @@ from ..geometry.rotation import rotation_angle
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
 from ..progress import progress_bar
-from .fuse import fuse
+from .fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
 from .views import auto_cameras, render_views, robust_bounds
@@ -75,10 +75,15 @@ class RegistrationResult:
     def inlier_rmse(self) -> float:
         return float(self.stages.get("coarse", {}).get("rmse", math.nan))
 
-    def fuse(self, model_a: GaussianModel, model_b: GaussianModel, mode: str = "concat") -> GaussianModel:
+    def fuse(self, model_a: GaussianModel, model_b: GaussianModel, mode: str = "auto",
+             cameras: tuple | None = None) -> GaussianModel:
+        """B moved into A's frame and merged with A. mode "auto": "visibility" when both models'
+        cameras are given (cameras=(cams_a, cams_b), each in its model's frame), else "concat"."""
         if self.transform is None:
             raise ValueError("registration produced no transform")
-        return fuse([model_a, model_b], [Sim3.identity(), self.transform], mode=mode)
+        mode = fusion_mode(mode, cameras)
+        return fuse([model_a, model_b], [Sim3.identity(), self.transform], mode=mode,
+                    cameras=list(cameras) if mode == "visibility" else None)
 
     def to_dict(self) -> dict:
         return {

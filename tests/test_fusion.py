@@ -1,0 +1,117 @@
+"""Visibility fusion (registration/fuse.py): which Gaussians of each model survive, against a planar
+scene where visibility has a closed form (no occlusion: a wall point is seen by a camera exactly when
+it projects inside the image), and Sim(3) equivariance."""
+
+import numpy as np
+import pytest
+import torch
+
+from photoreg.camera import Camera
+from photoreg.geometry.sh import C0
+from photoreg.geometry.sim3 import Sim3
+from photoreg.model import GaussianModel
+from photoreg.registration.fuse import fuse, fusion_mode, visibility_keep
+
+
+def _wall(x_lo, x_hi, grey, seed, n=1500):
+    """Flat Gaussians covering the plane z = 0 for x in [x_lo, x_hi], y in [-1, 1]."""
+    g = np.random.default_rng(seed)
+    p = np.stack([g.uniform(x_lo, x_hi, n), g.uniform(-1, 1, n), np.zeros(n)], 1)
+    ls = np.log(np.tile([0.06, 0.06, 0.004], (n, 1)))
+    return _model(p, ls, grey)
+
+
+def _model(p, ls, grey):
+    n = len(p)
+    q = torch.zeros(n, 4)
+    q[:, 0] = 1
+    sh = torch.full((n, 1, 3), (grey - 0.5) / C0)
+    return GaussianModel(torch.tensor(p, dtype=torch.float32), q, torch.tensor(ls, dtype=torch.float32),
+                         torch.full((n,), 4.0), sh)
+
+
+def _cameras(xs):
+    return [Camera.look_at((x, 0.0, 2.0), (x, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_deg=50, width=96, height=96)
+            for x in xs]
+
+
+def _in_view(points, cam):
+    uv, z = cam.project(torch.as_tensor(points, dtype=torch.float64))
+    u, v = uv[:, 0].numpy(), uv[:, 1].numpy()
+    return (z.numpy() > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    # A reconstructed x in [-2, 0.6] from 8 cameras over x in [-1.8, -0.4]; B x in [-0.6, 2] from 5
+    # cameras over x in [0.4, 1.8]: both have the strip [-0.6, 0.6], each saw its own end of it more.
+    a = _wall(-2.0, 0.6, 0.8, seed=1)
+    b = _wall(-0.6, 2.0, 0.2, seed=2)
+    # B's floaters: a blob above A's half, between A's cameras and the wall (A's views see through
+    # it), and one outside every camera of A (nothing contradicts it)
+    g = np.random.default_rng(3)
+    blob = np.array([-1.2, 0.0, 1.0]) + g.normal(0, 0.05, (40, 3))
+    far = np.array([1.2, 0.0, 1.2]) + g.normal(0, 0.03, (20, 3))
+    fl = _model(np.concatenate([blob, far]), np.log(np.full((60, 3), 0.03)), 0.5)
+    b = GaussianModel.concatenate([b, fl])
+    cams_a, cams_b = _cameras(np.linspace(-1.8, -0.4, 8)), _cameras(np.linspace(0.4, 1.8, 5))
+    keep_a, keep_b = visibility_keep([a, b], [cams_a, cams_b], backend="torch")
+    return dict(a=a, b=b, cams_a=cams_a, cams_b=cams_b, keep=(keep_a.numpy(), keep_b.numpy()), n_wall_b=1500)
+
+
+def test_floaters_in_the_other_models_free_space_are_dropped(scene):
+    keep_b, n = scene["keep"][1], scene["n_wall_b"]
+    assert not keep_b[n:n + 40].any()  # between A's cameras and A's wall
+    assert keep_b[n + 40:].all()  # no camera of A sees that far: nothing contradicts it
+    assert scene["keep"][0].mean() > 0.5
+
+
+def test_each_wall_point_is_kept_by_the_model_that_saw_it_from_more_cameras(scene):
+    # closed form: on a plane without occlusion a point is on the visible surface of a model in a
+    # camera exactly when it projects into the image (and that model covers the point)
+    checked = 0
+    for own, other, keep, own_cams, other_cams, other_span in (
+            (scene["a"], scene["b"], scene["keep"][0], scene["cams_a"], scene["cams_b"], (-0.6, 2.0)),
+            (scene["b"], scene["a"], scene["keep"][1], scene["cams_b"], scene["cams_a"], (-2.0, 0.6))):
+        p = own.means.double().numpy()[:1500]
+        n_own = sum(_in_view(p, c).astype(int) for c in own_cams)
+        covered = (p[:, 0] > other_span[0] + 0.1) & (p[:, 0] < other_span[1] - 0.1)
+        n_other = sum(_in_view(p, c).astype(int) for c in other_cams) * covered
+        # away from frustum edges (a pixel's width) the counts are unambiguous
+        near_edge = np.zeros(len(p), bool)
+        for c in own_cams + other_cams:
+            for d in (-0.03, 0.03):
+                near_edge |= _in_view(p + [d, 0, 0], c) != _in_view(p, c)
+                near_edge |= _in_view(p + [0, d, 0], c) != _in_view(p, c)
+        clear = ~near_edge & (np.abs(n_own - n_other) >= 1)
+        expect = ~(n_other > n_own)
+        assert clear.sum() > 300
+        np.testing.assert_array_equal(keep[:1500][clear], expect[clear])
+        checked += int((clear & ~expect).sum())
+    assert checked > 100  # both models lose part of the shared strip
+
+
+def test_visibility_fusion_is_equivariant_under_sim3(scene):
+    g = torch.Generator().manual_seed(0)
+    from photoreg.geometry.rotation import random_rotation
+
+    G = Sim3(torch.tensor(3.7, dtype=torch.float64), random_rotation(generator=g).double(),
+             torch.tensor([0.5, -2.0, 1.0], dtype=torch.float64))
+    b_moved = G.apply_to_model(scene["b"])
+    cams_b_moved = [G.apply_to_camera(c) for c in scene["cams_b"]]
+    fused = fuse([scene["a"], b_moved], [Sim3.identity(), G.inverse()], mode="visibility",
+                 cameras=[scene["cams_a"], cams_b_moved], backend="torch")
+    keep_a, keep_b = scene["keep"]
+    assert len(fused) == keep_a.sum() + keep_b.sum()
+    expect = torch.cat([scene["a"].means[torch.from_numpy(keep_a)], scene["b"].means[torch.from_numpy(keep_b)]])
+    torch.testing.assert_close(fused.means, expect, atol=1e-4, rtol=1e-4)
+
+
+def test_auto_mode_and_missing_cameras():
+    assert fusion_mode("auto", ([1], [2])) == "visibility"
+    assert fusion_mode("auto", (None, [2])) == "concat"
+    assert fusion_mode("auto", None) == "concat"
+    assert fusion_mode("resolve", ([1], [2])) == "resolve"
+    a = _wall(0, 1, 0.5, seed=0, n=20)
+    with pytest.raises(ValueError, match="cameras"):
+        fuse([a, a], [Sim3.identity(), Sim3.identity()], mode="visibility", cameras=[_cameras([0.5]), []])
