@@ -129,8 +129,8 @@ def report(rows, path_md, meta):
          "[0.2, 5]); `register_many` with the default RegistrationConfig: views rendered once per model, "
          "overlap discovery by SIFT retrieval over every model pair, pairwise registration of the promising "
          "pairs only (best view pair >= MultiConfig.min_view_matches = 16 verified matches), maximum-confidence spanning tree from model 0, "
-         "Sim(3) pose-graph optimisation over every edge. No joint photometric refinement over all models "
-         "(not implemented).", "",
+         "Sim(3) pose-graph optimisation over every edge. No photometric step over all overlaps (MultiConfig.joint_refine, "
+         "off by default; measured in multi_joint.md).", "",
          "Errors are those of each model's transform into model 0's frame against the truth: rotation angle, "
          "translation of the model's centroid as % of the scene extent, relative scale; `tree` = the spanning "
          "tree's chained poses, `global` = after pose-graph optimisation. Loop closure: the worst disagreement "

@@ -170,3 +170,53 @@ def test_joint_refinement_pulls_a_perturbed_model_back(chain_run):
     assert recs[0]["accepted"] and recs[0]["loss_final"] < recs[0]["loss_initial"]
     assert e1["rotation_deg"] < 0.5 * e0["rotation_deg"] and e1["scale_rel"] < 0.5 * e0["scale_rel"], (e0, e1)
     assert new[0] is poses[0] and new[2] is poses[2] and new[3] is None
+
+
+def test_register_many_drops_unusable_gaussians_like_register():
+    """register_many treats bad Gaussians as register() does (_for_estimation): NaN means and zero
+    quaternions are dropped and counted instead of refused, and models over max_gaussians are
+    estimated on a subset; the transforms still match the truth."""
+    d = make_demo_models(2, "chain", seed=1, n_gaussians=15_000, n_views=12)
+    models = [m.clone() for m in d["models"]]
+    models[1].means[0, 1] = float("nan")
+    models[1].quats[1] = 0.0
+    cap = len(models[0]) - 200
+    config = photoreg.RegistrationConfig(refine=False, progress=False, max_gaussians=cap)
+    r = photoreg.register_many(models, d["cameras"], config=config)
+    assert r.n_placed == 2
+    assert r.inputs[1]["non_finite"] == 1 and r.inputs[1]["zero_quat"] == 1
+    assert r.inputs[1]["estimated_on"] == min(cap, len(models[1]) - 2)
+    assert r.inputs[0]["dropped"] == 0 and r.inputs[0]["estimated_on"] == cap
+    assert r.to_dict()["input_check"] == r.inputs
+    err = transform_errors(r.transforms[1], d["truths"][1], d["models"][1].means, float(d["meta"]["extent"]))
+    assert err["rotation_deg"] < 1.0 and err["scale_rel"] < 0.01 and err["translation_frac"] < 0.01, err
+
+
+def test_register_many_photometric_step_refits_every_edge_and_keeps_the_more_consistent_set():
+    """MultiConfig(joint_refine="photometric") on a 4-model ring (one loop), coarse registrations only:
+    every edge refitted at its overlap views with a positive-definite information; the refitted set is
+    used exactly when it agrees better around the loop, and the poses match the truth."""
+    from photoreg.registration.multi import MultiConfig
+
+    d = make_demo_models(4, "ring", seed=2, n_gaussians=15_000, n_views=12)
+    config = photoreg.RegistrationConfig(refine=False, progress=False, refine_widths=(64,), refine_views=4)
+    r = photoreg.register_many(d["models"], d["cameras"], config=config,
+                               multi_config=MultiConfig(joint_refine="photometric"))
+    assert r.n_placed == 4 and r.graph.loop_closure()["n_loops"] >= 1
+    j = r.joint
+    assert len(j["edges"]) == len(r.graph.edges) and all(rec["views"] == 4 for rec in j["edges"])
+    assert j["used"] == (j["inconsistency_photometric"] < j["inconsistency_registered"])
+    if j["used"]:
+        assert all(e.information is not None and np.linalg.eigvalsh(e.information).min() > 0 for e in r.graph.edges)
+    assert "joint_photometric" in r.timings and json.dumps(r.to_dict()["joint_refinement"])
+    extent = float(d["meta"]["extent"])
+    for k in (1, 2, 3):
+        err = transform_errors(r.transforms[k], d["truths"][k], d["models"][k].means, extent)
+        assert err["rotation_deg"] < 1.0 and err["scale_rel"] < 0.01, err
+    # without a loop there is nothing to compare: the step is skipped, not guessed
+    r2 = photoreg.register_many(d["models"][:2], d["cameras"][:2], config=config,
+                                multi_config=MultiConfig(joint_refine="photometric"))
+    assert r2.joint["used"] is False and "no loop" in r2.joint["skipped"]
+    with pytest.raises(ValueError, match="joint_refine"):
+        photoreg.register_many(d["models"][:2], d["cameras"][:2], config=config,
+                               multi_config=MultiConfig(joint_refine="sideways"))

@@ -10,9 +10,12 @@ The cost: rendering and feature extraction grow with the number of models, the c
 matching with the number of model pairs, and the expensive part (coarse + photometric refinement)
 with the number of promising (overlapping) pairs only.
 
-Optional (MultiConfig.joint_refine, off by default): Gauss-Seidel photometric refinement of each model
-against all its neighbours at once after the pose graph (joint.py); not one simultaneous LM over all
-poses.
+Optional (MultiConfig.joint_refine, off by default, see benchmarks/results/multi_joint.md):
+"photometric": every registered pair refitted at its own overlap views, the pose graph solved over
+those edges with their photometric Hessians as information matrices (joint.py; a Laplace
+approximation of one photometric optimisation of all poses over all overlaps), kept only when the
+refitted edges agree better around the graph's loops than the registered ones; "gauss-seidel": each
+model refined against all its neighbours at once after the pose graph.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ from ..camera import Camera
 from ..errors import InputError
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
-from .fuse import fuse
-from .pipeline import RegistrationConfig, RegistrationResult, _check_model, prepare_views, register
+from .fuse import fuse, fusion_mode
+from .pipeline import RegistrationConfig, RegistrationResult, _for_estimation, prepare_views, register
 from .posegraph import PoseEdge, PoseGraphSolution, solve_pose_graph
 from .views import robust_bounds
 
@@ -49,9 +52,12 @@ class MultiConfig:
     max_edge_rotation_deg: float = 3.0
     max_edge_scale: float = 0.03
     max_edge_translation: float = 0.03  # fraction of model 0's extent
-    # photometric refinement over the overlaps after the pose graph (joint.py; off by default: on the
-    # demo it did not improve on the pose graph, see benchmarks/results/multi_joint.md)
-    joint_refine: bool = False
+    # photometric optimisation over the overlaps of all models (joint.py, benchmarks/results/multi_joint.md):
+    # "photometric": every pair refitted at its own overlap views, the pose graph over those edges with
+    # their photometric Hessians as information (a Laplace approximation of optimising all poses at once),
+    # kept only when the refitted edges agree better around the loops; "gauss-seidel" (or True): sweeps
+    # refining each model against its neighbours after the pose graph; "off" (or False): neither
+    joint_refine: str | bool = False
     joint_sweeps: int = 1
 
 
@@ -65,7 +71,8 @@ class MultiRegistrationResult:
     timings: dict
     reasons: dict = field(default_factory=dict)  # model index -> why it was left out
     pair_results: dict = field(default_factory=dict)  # (i, j) -> RegistrationResult
-    joint: list | None = None  # joint photometric refinement steps (MultiConfig.joint_refine)
+    joint: list | dict | None = None  # the photometric step's records (MultiConfig.joint_refine)
+    inputs: list | None = None  # per model: what _for_estimation dropped and how many Gaussians were used
     graph_transforms: list | None = None  # the pose graph's poses (== transforms without joint refinement)
 
     @property
@@ -80,10 +87,13 @@ class MultiRegistrationResult:
     def success(self) -> bool:
         return not self.left_out
 
-    def fuse(self, models: list[GaussianModel], mode: str = "concat") -> GaussianModel:
-        """The placed models, in model 0's frame, merged (left-out models are not included)."""
+    def fuse(self, models: list[GaussianModel], mode: str = "concat", cameras: list | None = None) -> GaussianModel:
+        """The placed models, in model 0's frame, merged (left-out models are not included). mode "auto"
+        (the CLI's default): visibility fusion when `cameras` gives every model's cameras, else concat."""
         keep = [k for k, T in enumerate(self.transforms) if T is not None]
-        return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=mode)
+        cams = None if cameras is None else [cameras[k] for k in keep]
+        return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=fusion_mode(mode, cams),
+                    cameras=cams)
 
     def to_dict(self, files: list[str] | None = None) -> dict:
         files = files or [f"model_{k}" for k in range(len(self.transforms))]
@@ -108,6 +118,8 @@ class MultiRegistrationResult:
                "graph": graph, "timings": self.timings}
         if self.joint is not None:
             out["joint_refinement"] = self.joint
+        if self.inputs is not None:
+            out["input_check"] = self.inputs
         return out
 
 
@@ -146,6 +158,70 @@ def edge_weight(edge: dict) -> float:
 WEIGHT_EXPONENT = 4
 
 
+def joint_mode(mc: MultiConfig) -> str:
+    v = mc.joint_refine
+    mode = {False: "off", True: "gauss-seidel"}[v] if isinstance(v, bool) else ("off" if v is None else v)
+    if mode not in ("off", "photometric", "gauss-seidel"):
+        raise ValueError(f"MultiConfig.joint_refine: unknown {v!r} (off, photometric, gauss-seidel)")
+    return mode
+
+
+def photometric_edges(models, cameras, pose_edges: list[PoseEdge], extents, config: RegistrationConfig,
+                      log=None) -> tuple[list[PoseEdge], list[dict]]:
+    """Each registered pair's term of the photometric objective over all overlaps (joint.refine_edge):
+    copies of the edges with the pair's optimum at its own overlap views and the information there
+    (unscaled; see scale_information). Returns (edges, per-edge records)."""
+    from .joint import refine_edge
+
+    out, records = [], []
+    for e in pose_edges:
+        T, L, rec = refine_edge(models[e.i], models[e.j], e.transform, cameras[e.i], cameras[e.j], config)
+        rec.update({"i": e.i, "j": e.j, "transform": T.to_dict()["matrix"]})
+        records.append(rec)
+        out.append(PoseEdge(e.i, e.j, T, e.confidence, dict(e.info), information=L))
+        if log is not None:
+            log(f"photometric edge {e.i}-{e.j}: {rec['views']} views, moved {rec.get('change_rotation_deg', 0):.3f} deg")
+    return out, records
+
+
+def inconsistency(sol: PoseGraphSolution, mc: MultiConfig) -> float | None:
+    """The worst loop-closure errors after optimisation (rotation, scale, translation), each over the
+    expected edge error (mc.sigmas), summed; None without loops. Without the truth, how well independent
+    pairwise registrations agree around loops is the evidence of which set of edges is more accurate (on
+    the demo it picked the better set in 6 of 6 tuning runs, benchmarks/results/multi_joint.md)."""
+    lc = sol.loop_closure()
+    if not lc["n_loops"] or lc["global"] is None:
+        return None
+    g = lc["global"]
+    return (g["translation_frac"] / mc.sigmas[0] + math.radians(g["rotation_deg"]) / mc.sigmas[1]
+            + g["scale_rel"] / mc.sigmas[2])
+
+
+def scale_information(pose_edges: list[PoseEdge], extents, mc: MultiConfig) -> float:
+    """Scale every edge information by one factor so that the median edge's (geometric-mean)
+    information equals the scalar weighting's diag(1/sigma^2) in the pose graph's normalised frames:
+    the relative weights of the edges and of their directions stay photometric, and the Huber
+    threshold keeps its meaning. Edges with a non-positive-definite information lose it."""
+    gdets = []
+    for e in pose_edges:
+        if e.information is None:
+            continue
+        sign, logdet = np.linalg.slogdet(e.information)
+        if sign <= 0 or np.linalg.eigvalsh(e.information).min() <= 0:
+            e.information = None
+            continue
+        # the normalised frames scale the tangent by model j's extent: det -> det x extent^6
+        gdets.append((logdet + 6 * math.log(extents[e.j])) / 7)
+    if not gdets:
+        return math.nan
+    sig = np.asarray([mc.sigmas[0]] * 3 + [mc.sigmas[1]] * 3 + [mc.sigmas[2]], float)
+    factor = math.exp(float(np.mean(np.log(1.0 / sig ** 2))) - float(np.median(gdets)))
+    for e in pose_edges:
+        if e.information is not None:
+            e.information = e.information * factor
+    return factor
+
+
 def _edge_summary(i, j, r: RegistrationResult) -> dict:
     return {"i": i, "j": j, "success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
             "transform": r.transform.to_dict()["matrix"] if r.transform is not None else None,
@@ -162,14 +238,18 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
 
     config = config or RegistrationConfig()
     mc = multi_config or MultiConfig()
+    mode = joint_mode(mc)
     n = len(models)
     if n < 2:
         raise InputError(None, f"need at least two models, got {n}")
     cameras = list(cameras) if cameras is not None else [None] * n
     if len(cameras) != n:
         raise InputError(None, f"got {len(cameras)} camera lists for {n} models")
-    for k, m in enumerate(models):
-        _check_model(m, f"model {k}")
+    # as register() does: unusable Gaussians dropped (counted), large models estimated on their most
+    # visible Gaussians; the transforms found apply to (and fuse) the models as passed
+    checked = [_for_estimation(m, f"model {k}", config) for k, m in enumerate(models)]
+    models = [c[0] for c in checked]
+    input_info = [c[1] for c in checked]
     timings: dict = {}
 
     t0 = time.perf_counter()
@@ -213,17 +293,38 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
     timings["pairs"] = time.perf_counter() - t0
     timings["n_pairs_registered"] = len(chosen)
 
+    joint_records = None
     t0 = time.perf_counter()
     sol, dropped = solve_consistent(n, pose_edges, centres, extents, mc)
+    timings["pose_graph"] = time.perf_counter() - t0
+    if mode == "photometric" and sol.loop_closure()["n_loops"]:
+        t0 = time.perf_counter()
+        _log(config, f"photometric objective over the overlaps of {len(pose_edges)} pairs")
+        ph_edges, recs = photometric_edges(models, [p[0] for p in prepared], pose_edges, extents, config,
+                                           log=lambda m: _log(config, m))
+        # like for like: the refitted edges under the same scalar weights as the registered ones
+        plain = [PoseEdge(e.i, e.j, e.transform, e.confidence, e.info) for e in ph_edges]
+        before, after = inconsistency(sol, mc), inconsistency(solve_consistent(n, plain, centres, extents, mc)[0], mc)
+        joint_records = {"edges": recs, "inconsistency_registered": before, "inconsistency_photometric": after,
+                         "used": after is not None and before is not None and after < before}
+        if joint_records["used"]:
+            joint_records["information_scale"] = scale_information(ph_edges, extents, mc)
+            sol, dropped = solve_consistent(n, ph_edges, centres, extents, mc)
+            for pe in ph_edges:
+                edges[pe.info["edge"]]["photometric_transform"] = pe.transform.to_dict()["matrix"]
+        _log(config, f"photometric edges {'used' if joint_records['used'] else 'not used'}: loop inconsistency "
+                     f"{before} registered, {after} photometric")
+        timings["joint_photometric"] = time.perf_counter() - t0
+    elif mode == "photometric":
+        joint_records = {"used": False, "skipped": "no loop in the graph: nothing tells which edges are better"}
     for pe in dropped:
         edges[pe.info["edge"]]["dropped"] = "inconsistent with the other edges after global optimisation"
         _log(config, f"dropped edge {pe.i}-{pe.j}: inconsistent with the others")
     pose_edges = sol.edges
-    timings["pose_graph"] = time.perf_counter() - t0
     timings["total"] = sum(v for k, v in timings.items() if k != "n_pairs_registered")
 
-    transforms, joint_records = sol.poses, None
-    if mc.joint_refine:
+    transforms = sol.poses
+    if mode == "gauss-seidel":
         from .joint import joint_refine
 
         t0 = time.perf_counter()
@@ -252,7 +353,7 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
             reasons[k] = "registered only to models that are not connected to the first model"
     return MultiRegistrationResult(transforms=transforms, tree_transforms=sol.tree_poses, candidates=candidates,
                                    edges=edges, graph=sol, timings=timings, reasons=reasons, pair_results=pair_results,
-                                   joint=joint_records, graph_transforms=sol.poses)
+                                   joint=joint_records, graph_transforms=sol.poses, inputs=input_info)
 
 
 def solve_consistent(n: int, pose_edges: list[PoseEdge], centres, extents, mc: MultiConfig | None = None

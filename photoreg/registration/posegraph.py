@@ -16,6 +16,11 @@ consistent placement of every model in the first model's frame.
    Jacobians are closed form: d r / d d_j = Jr^-1(r), d r / d d_i = -Jr^-1(r) Ad(X_j^-1 X_i), with
    Jr^-1(r) = I + ad(r)/2 + ad(r)^2/12 (exact at r = 0; the tests compare them with finite differences).
 
+An edge may instead carry a full 7x7 information matrix (PoseEdge.information, in the right tangent
+of its own transform, raw frames: T_ij <- T_ij Exp(r)), for example the photometric Gauss-Newton
+Hessian of its pairwise registration (joint.py); then || r ||^2_Lambda uses it (moved into the
+normalised frames) in place of confidence x diag(1/sigma^2).
+
 Everything runs in normalised frames: model k's coordinates shifted by its centre and divided by
 its extent, so translations in the residual are fractions of a model's size, whatever its scale.
 Edge errors (loop-closure errors) are reported as the rotation angle, the relative scale and the
@@ -173,6 +178,7 @@ class PoseEdge:
     transform: Sim3  # maps model j into model i's frame
     confidence: float = 1.0
     info: dict = field(default_factory=dict)
+    information: np.ndarray | None = None  # 7x7, right tangent of `transform` (raw frames); replaces the weights
 
 
 @dataclass
@@ -290,15 +296,19 @@ def optimize_poses(n: int, edges: list[PoseEdge], poses: list[np.ndarray | None]
     free = [k for k in range(n) if poses[k] is not None and k != root]
     col = {k: c for c, k in enumerate(free)}
     used = [e for e in edges if poses[e.i] is not None and poses[e.j] is not None]
-    info_sqrt = np.concatenate([np.full(3, 1 / sigmas[0]), np.full(3, 1 / sigmas[1]), [1 / sigmas[2]]])
+    default_sqrt = np.diag(np.concatenate([np.full(3, 1 / sigmas[0]), np.full(3, 1 / sigmas[1]), [1 / sigmas[2]]]))
+    # whitened residual U r, U^T U = the edge's information; scalar-weighted edges keep their weight
+    # outside the Huber kernel (w rho(|U r|^2)), information edges have w = 1
+    U = {id(e): default_sqrt if e.information is None else _sqrt_information(e.information) for e in used}
+    W = {id(e): e.confidence if e.information is None else 1.0 for e in used}
     X = [None if p is None else p.copy() for p in poses]
     stats = {"n_free": len(free), "n_edges": len(used), "history": []}
 
     def cost_of(Xs):
         c = 0.0
         for e in used:
-            r = info_sqrt * residual(Xs[e.i], Xs[e.j], e.T)
-            c += e.confidence * _huber(float(r @ r), huber)
+            r = U[id(e)] @ residual(Xs[e.i], Xs[e.j], e.T)
+            c += W[id(e)] * _huber(float(r @ r), huber)
         return c
 
     cost = cost_of(X)
@@ -315,10 +325,11 @@ def optimize_poses(n: int, edges: list[PoseEdge], poses: list[np.ndarray | None]
         g = np.zeros(m)
         for e in used:
             r, Ji, Jj = residual_jacobians(X[e.i], X[e.j], e.T)
-            rw = info_sqrt * r
+            Ue = U[id(e)]
+            rw = Ue @ r
             sq = float(rw @ rw)
-            w = e.confidence * _huber_weight(sq, huber)
-            blocks = [(e.i, info_sqrt[:, None] * Ji), (e.j, info_sqrt[:, None] * Jj)]
+            w = W[id(e)] * _huber_weight(sq, huber)
+            blocks = [(e.i, Ue @ Ji), (e.j, Ue @ Jj)]
             for a, Ja in blocks:
                 if a not in col:
                     continue
@@ -366,11 +377,18 @@ def _huber_weight(sq: float, k: float) -> float:
     return 1.0 if r <= k else k / r
 
 
-class _NormEdge:
-    __slots__ = ("i", "j", "T", "confidence")
+def _sqrt_information(L: np.ndarray) -> np.ndarray:
+    """U with U^T U = L (symmetric part; eigenvalues floored at 1e-12 of the largest)."""
+    w, V = np.linalg.eigh(0.5 * (L + L.T))
+    w = np.maximum(w, 1e-12 * max(float(w.max()), 1e-300))
+    return (V * np.sqrt(w)).T
 
-    def __init__(self, i, j, T, confidence):
-        self.i, self.j, self.T, self.confidence = i, j, T, confidence
+
+class _NormEdge:
+    __slots__ = ("i", "j", "T", "confidence", "information")
+
+    def __init__(self, i, j, T, confidence, information=None):
+        self.i, self.j, self.T, self.confidence, self.information = i, j, T, confidence, information
 
 
 def solve_pose_graph(n: int, edges: list[PoseEdge], centres=None, extents=None, *, root: int = 0,
@@ -384,7 +402,11 @@ def solve_pose_graph(n: int, edges: list[PoseEdge], centres=None, extents=None, 
     tree, comp = spanning_tree(n, edges, root)
     tree_raw = chain_tree(n, edges, tree, root)
     # normalised quantities: T' = N_i T N_j^-1, X' = N_0 X N_k^-1
-    nedges = [_NormEdge(e.i, e.j, N[e.i] @ to_matrix(e.transform) @ Ninv[e.j], float(e.confidence)) for e in edges]
+    # an information matrix moves with the tangent: T' Exp(r) = N_i T Exp(Ad(N_j^-1) r) N_j^-1
+    nedges = [_NormEdge(e.i, e.j, N[e.i] @ to_matrix(e.transform) @ Ninv[e.j], float(e.confidence),
+                        None if e.information is None
+                        else adjoint(Ninv[e.j]).T @ np.asarray(e.information, float) @ adjoint(Ninv[e.j]))
+              for e in edges]
     Xt = [None if p is None else N[root] @ p @ Ninv[k] for k, p in enumerate(tree_raw)]
     if optimize:
         Xg, stats = optimize_poses(n, nedges, Xt, root=root, **opts)
