@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import photoreg
 from photoreg.cli import main
@@ -16,6 +17,7 @@ from photoreg.eval.metrics import transform_errors
 from photoreg.geometry.sim3 import Sim3
 from photoreg.io import load_model, save_model, write_cameras_json
 from photoreg.registration import multi_commands
+from photoreg.registration.fuse import fuse
 from photoreg.registration.multi_commands import parse_camera_map
 
 
@@ -118,8 +120,13 @@ def test_cli_many_models_places_related_and_leaves_out_unrelated(chain_run, caps
     for e in g["edges"]:
         assert {"confidence", "residual_tree", "residual_global", "transform"} <= set(e)
     assert g["component"] == [0, 1, 2]
+    # every placed model came with cameras: visibility fusion, the same as the API's on the placed three
     fused = load_model(out / "fused.ply")
-    assert len(fused) == sum(len(d["models"][k]) for k in range(3))
+    assert doc["fusion"]["mode"] == "visibility" and doc["fusion"]["fused_gaussians"] == len(fused)
+    expect = fuse(d["models"][:3], [Sim3.from_matrix(doc["models"][k]["matrix"]) for k in range(3)],
+                  mode="visibility", cameras=d["cameras"][:3])
+    assert len(expect) == len(fused) < sum(len(d["models"][k]) for k in range(3))
+    torch.testing.assert_close(fused.means, expect.means, atol=1e-4, rtol=1e-5)
 
 
 def test_api_register_many_matches_the_graph(chain_run):

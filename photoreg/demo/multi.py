@@ -137,7 +137,7 @@ def run_demo_many(n_models: int = 4, layout: str = "ring", seed: int = 0, config
     t_gen = time.perf_counter() - t0
     result = register_many(d["models"], d["cameras"], config=config, multi_config=multi_config)
     errors = demo_errors(result, d)
-    fused = result.fuse(d["models"]) if result.n_placed > 1 else None
+    fused = result.fuse(d["models"], cameras=d["cameras"]) if result.n_placed > 1 else None
     if evaluate_psnr and fused is not None:
         errors["psnr_fused"] = heldout_psnr(fused, d["scene"], d["cams_test"])
     return {"data": d, "result": result, "errors": errors, "fused": fused, "generation_s": t_gen}

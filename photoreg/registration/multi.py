@@ -10,12 +10,12 @@ The cost: rendering and feature extraction grow with the number of models, the c
 matching with the number of model pairs, and the expensive part (coarse + photometric refinement)
 with the number of promising (overlapping) pairs only.
 
-Optional (MultiConfig.joint_refine, off by default, see benchmarks/results/multi_joint.md):
+Then (MultiConfig.joint_refine, see benchmarks/results/multi_joint.md):
 "photometric": every registered pair refitted at its own overlap views, the pose graph solved over
 those edges with their photometric Hessians as information matrices (joint.py; a Laplace
 approximation of one photometric optimisation of all poses over all overlaps), kept only when the
-refitted edges agree better around the graph's loops than the registered ones; "gauss-seidel": each
-model refined against all its neighbours at once after the pose graph.
+refitted edges agree better around the graph's loops than the registered ones (the default);
+"gauss-seidel": each model refined against all its neighbours at once after the pose graph; "off".
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class MultiConfig:
     # their photometric Hessians as information (a Laplace approximation of optimising all poses at once),
     # kept only when the refitted edges agree better around the loops; "gauss-seidel" (or True): sweeps
     # refining each model against its neighbours after the pose graph; "off" (or False): neither
-    joint_refine: str | bool = False
+    joint_refine: str | bool = "photometric"
     joint_sweeps: int = 1
 
 
@@ -87,7 +87,7 @@ class MultiRegistrationResult:
     def success(self) -> bool:
         return not self.left_out
 
-    def fuse(self, models: list[GaussianModel], mode: str = "concat", cameras: list | None = None) -> GaussianModel:
+    def fuse(self, models: list[GaussianModel], mode: str = "auto", cameras: list | None = None) -> GaussianModel:
         """The placed models, in model 0's frame, merged (left-out models are not included). mode "auto"
         (the CLI's default): visibility fusion when `cameras` gives every model's cameras, else concat."""
         keep = [k for k, T in enumerate(self.transforms) if T is not None]

@@ -74,10 +74,15 @@ def cmd_register_many(args) -> int:
     if len(paths) == 2:  # the two-model command, exactly as before
         args.cameras_a, args.cameras_b, args.cameras = cam_files[0], cam_files[1], None
         return cmd_register(args)
+    if args.fuse == "visibility" and not all(cam_files):
+        missing = ", ".join(p for p, f in zip(paths, cam_files) if not f)
+        raise InputError(None, f"--fuse visibility needs every model's cameras (--cameras MODEL=FILE); none for {missing}")
     outdir = _prepare_outdir(args.output, paths, args.overwrite)
     models, notes = _load_models(paths)
     cameras = [read_cameras(f) if f else None for f in cam_files]
-    result = register_many(models, cameras, config=_config(args))
+    from .multi import MultiConfig
+
+    result = register_many(models, cameras, config=_config(args), multi_config=MultiConfig(joint_refine=getattr(args, "joint_refine", "photometric")))
     files = [Path(p).name for p in paths]
     doc = result.to_dict(files)
     for entry, p, cf in zip(doc["models"], paths, cam_files):
@@ -85,10 +90,18 @@ def cmd_register_many(args) -> int:
         entry["cameras"] = cf
     if notes:
         doc["notes"] = notes
+    fused = None
+    if result.n_placed >= 2:
+        from .fuse import fusion_mode
+
+        placed = [k for k, T in enumerate(result.transforms) if T is not None]
+        mode = fusion_mode(args.fuse, [cameras[k] for k in placed])
+        fused = result.fuse(models, mode=mode, cameras=cameras)
+        doc["fusion"] = {"mode": mode, "gaussians": [len(models[k]) for k in placed], "fused_gaussians": len(fused)}
     write_json(outdir / "registration.json", doc)
     wrote_fused = False
-    if result.n_placed >= 2:
-        save_model(result.fuse(models, mode=args.fuse), outdir / "fused.ply")
+    if fused is not None:
+        save_model(fused, outdir / "fused.ply")
         wrote_fused = True
     elif (outdir / "fused.ply").is_file():  # left from an earlier run (--overwrite): it would not match
         (outdir / "fused.ply").unlink()
@@ -177,6 +190,8 @@ def cmd_demo_many(args) -> int:
 def add_register_options(s) -> None:
     s.add_argument("--cameras", action="append", metavar="MODEL=FILE",
                    help="cameras of one model (repeatable), MODEL as given or its file name")
+    s.add_argument("--joint-refine", choices=["photometric", "gauss-seidel", "off"], default="photometric",
+                   help="three or more models: the photometric step over all overlaps after the pose graph")
 
 
 def add_demo_options(s) -> None:
