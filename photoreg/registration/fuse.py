@@ -12,7 +12,7 @@ from ..geometry.transform import transform_model
 from ..model import GaussianModel
 
 FUSE_MODES = ("visibility", "concat", "resolve")
-VISIBILITY_MARGIN = 0.1  # depth tolerance, relative; chosen on the demo scene (benchmarks/results/fusion.md)
+VISIBILITY_MARGIN = 0.1  # depth tolerance, relative (how it was chosen: BENCHMARKS.md, fusion modes)
 MAX_VISIBILITY_CAMERAS = 64  # per model, evenly spaced through its list
 VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface renders
 
