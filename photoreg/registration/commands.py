@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 from pathlib import Path
 
 from ..errors import InputError, RegistrationFailed
@@ -89,6 +90,8 @@ def cmd_register(args) -> int:
         doc["notes"] = notes
     fused = None
     if result.success or (args.force and result.transform is not None):
+        if not args.quiet:
+            print(f"[photoreg] fusing ({mode}) {len(a)} + {len(b)} Gaussians", file=sys.stderr, flush=True)
         fused = result.fuse(a, b, mode=mode, cameras=(cams_a, cams_b))
         doc["fusion"] = {"mode": mode, "gaussians": [len(a), len(b)], "fused_gaussians": len(fused)}
     _write_outputs(outdir, doc, fused)
@@ -109,8 +112,6 @@ def load_for_registration(paths):
     Non-finite and degenerate Gaussians are dropped (counted, and reported on stderr); a model
     with fewer than MIN_REGISTER_GAUSSIANS usable Gaussians is an InputError naming its file.
     """
-    import sys
-
     from ..io import load_model
     from ..io.validate import MIN_REGISTER_GAUSSIANS, clean_model, sh_degree_note
 
