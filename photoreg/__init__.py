@@ -26,7 +26,6 @@ from .registration.pipeline import RegistrationConfig, RegistrationResult, regis
 from .registration.multi import MultiConfig, MultiRegistrationResult, register_many
 
 
-
 def train(*args, **kwargs):
     """Train a 3DGS model from posed images: see :func:`photoreg.training.train`."""
     from .training import train as _train
@@ -34,9 +33,9 @@ def train(*args, **kwargs):
     return _train(*args, **kwargs)
 
 
-__all__ = ["train", 
+__all__ = [
     "Camera", "GaussianModel", "InputError", "ModelsLeftOut", "MultiConfig", "MultiRegistrationResult",
     "PhotoregError", "RegistrationConfig", "RegistrationFailed", "RegistrationResult", "RenderOutput", "Sim3",
-    "load_model", "read_cameras", "register", "register_many", "render", "save_model", "transform_model", "umeyama",
-    "write_cameras_json",
+    "load_model", "read_cameras", "register", "register_many", "render", "save_model", "train", "transform_model",
+    "umeyama", "write_cameras_json",
 ]

@@ -10,7 +10,7 @@ import torch
 
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
-from ..registration.fuse import fuse
+from ..registration.fuse import fuse, fusion_mode, fusion_summary
 from ..rendering import render
 from .scene import make_partial_model, make_room, make_trajectories, random_sim3
 
@@ -89,8 +89,8 @@ def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> di
     doc = registration_json(["model_a.ply", "model_b.ply"], result)
     if out["fused"] is not None:
         save_model(out["fused"], outdir / "fused.ply")
-        doc["fusion"] = {"mode": "visibility", "gaussians": [len(d["model_a"]), len(d["model_b"])],
-                         "fused_gaussians": len(out["fused"])}
+        mode = fusion_mode("auto", (d["cams_a"], d["cams_b"]))  # as result.fuse chose it
+        doc["fusion"] = fusion_summary(mode, [d["model_a"], d["model_b"]], out["fused"])
     doc["demo"] = {"overlap": overlap, "seed": seed, "truth": out["truth"].to_dict(), "errors": out["errors"],
                    "generation_s": out["generation_s"], "extent": float(d["meta"]["extent"])}
     write_json(outdir / "registration.json", doc)

@@ -66,7 +66,7 @@ def _config(args):
 
 def cmd_register(args) -> int:
     from ..io import read_cameras
-    from .fuse import fusion_mode
+    from .fuse import fusion_mode, fusion_summary
     from .pipeline import register
 
     if len(args.models) != 2 or getattr(args, "cameras", None):  # any number of models: multi_commands.py
@@ -93,7 +93,7 @@ def cmd_register(args) -> int:
         if not args.quiet:
             print(f"[photoreg] fusing ({mode}) {len(a)} + {len(b)} Gaussians", file=sys.stderr, flush=True)
         fused = result.fuse(a, b, mode=mode, cameras=(cams_a, cams_b))
-        doc["fusion"] = {"mode": mode, "gaussians": [len(a), len(b)], "fused_gaussians": len(fused)}
+        doc["fusion"] = fusion_summary(mode, [a, b], fused)
     _write_outputs(outdir, doc, fused)
     if args.report:
         from ..report import write_report

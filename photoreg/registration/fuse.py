@@ -24,6 +24,11 @@ def fusion_mode(mode: str, cameras) -> str:
     return "visibility" if cameras is not None and all(c for c in cameras) else "concat"
 
 
+def fusion_summary(mode: str, models: list[GaussianModel], fused: GaussianModel) -> dict:
+    """registration.json's "fusion" entry."""
+    return {"mode": mode, "gaussians": [len(m) for m in models], "fused_gaussians": len(fused)}
+
+
 def common_sh_degree(models: list[GaussianModel]) -> int:
     return min(m.sh_degree for m in models)
 

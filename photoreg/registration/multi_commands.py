@@ -82,7 +82,7 @@ def cmd_register_many(args) -> int:
     cameras = [read_cameras(f) if f else None for f in cam_files]
     from .multi import MultiConfig
 
-    result = register_many(models, cameras, config=_config(args), multi_config=MultiConfig(joint_refine=getattr(args, "joint_refine", "photometric")))
+    result = register_many(models, cameras, config=_config(args), multi_config=MultiConfig(joint_refine=args.joint_refine))
     files = [Path(p).name for p in paths]
     doc = result.to_dict(files)
     for entry, p, cf in zip(doc["models"], paths, cam_files):
@@ -92,12 +92,12 @@ def cmd_register_many(args) -> int:
         doc["notes"] = notes
     fused = None
     if result.n_placed >= 2:
-        from .fuse import fusion_mode
+        from .fuse import fusion_mode, fusion_summary
 
         placed = [k for k, T in enumerate(result.transforms) if T is not None]
         mode = fusion_mode(args.fuse, [cameras[k] for k in placed])
         fused = result.fuse(models, mode=mode, cameras=cameras)
-        doc["fusion"] = {"mode": mode, "gaussians": [len(models[k]) for k in placed], "fused_gaussians": len(fused)}
+        doc["fusion"] = fusion_summary(mode, [models[k] for k in placed], fused)
     write_json(outdir / "registration.json", doc)
     wrote_fused = False
     if fused is not None:

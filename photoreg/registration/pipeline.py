@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..errors import InputError
 from ..geometry.rotation import rotation_angle
 from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
@@ -107,13 +106,6 @@ def _log(config, msg):
 
 def _sim3_summary(T: Sim3 | None) -> dict | None:
     return None if T is None else T.to_dict()
-
-
-def _check_model(model: GaussianModel, name: str):
-    if len(model) == 0:
-        raise InputError(name, "model has no Gaussians")
-    if not bool(model.finite_mask().all()):
-        raise InputError(name, "model has non-finite values (drop them before registering)")
 
 
 def _for_estimation(model: GaussianModel, name: str, config: RegistrationConfig) -> tuple[GaussianModel, dict]:
