@@ -19,7 +19,11 @@ reference images renders of the full scene, upper bound = A and B fused with the
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
 same files; each method's transform T is fused as photoreg fuses models that come with cameras
 (visibility fusion, registration/fuse.py) and, as the paper did, by concatenating A and T(B); both
-are evaluated on the held-out images (PSNR, SSIM; LPIPS n/a: no backbone weights here). "success" = within 2 deg, 2 % of the extent, 2 % scale of the truth.
+are evaluated on the held-out images (PSNR, SSIM; LPIPS n/a: no backbone weights here). "+ft": the
+visibility-fused model after photoreg's fine-tune (training/finetune.py, --finetune N iterations) on
+A's and B's training images, B's cameras moved by the method's T; the upper bound and the
+true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
+scale of the truth.
 
 Writes benchmarks/results/paper_table.json and .md.
 """
@@ -51,6 +55,7 @@ from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
 from photoreg.registration.fuse import fuse
 from photoreg.model import GaussianModel
 from photoreg.rendering import render
+from photoreg.training.data import TrainingData
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"
@@ -322,12 +327,46 @@ def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
     return {**vis, "psnr_concat": cat["psnr"], "ssim_concat": cat["ssim"]}
 
 
-def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs, extent, methods, run_dir, timeout,
-                 log) -> list:
+def finetuned_metrics(model, datasets, transforms, iterations, test_cams, test_imgs) -> dict:
+    """Held-out metrics of `model` after photoreg's fine-tune on every dataset's images
+    (dataset i's cameras moved into A's frame by transforms[i])."""
+    from photoreg.training.finetune import finetune
+
+    t0 = time.perf_counter()
+    res = finetune(model, datasets, transforms, iterations=iterations, seed=0)
+    m = image_metrics(res.model, test_cams, test_imgs)
+    return {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": time.perf_counter() - t0}
+
+
+def reference_fusion(a, b, truth, cams_a, cams_b, test_cams, test_imgs, datasets, args) -> dict:
+    """A and B fused with the true transform (and fine-tuned, when the table has that column)."""
+    out = fused_metrics(a, b, truth, cams_a, cams_b, test_cams, test_imgs)
+    if args.finetune:
+        fused = fuse([a, b], [Sim3.identity(), truth], mode="visibility", cameras=[cams_a, cams_b])
+        out.update(finetuned_metrics(fused, datasets, [Sim3.identity(), truth], args.finetune, test_cams, test_imgs))
+    return out
+
+
+def previous_rows(args, scene, overlap) -> dict | None:
+    """{method: row} of this scene and overlap in the --reuse-transforms file (None: run every method)."""
+    if not args.reuse_transforms:
+        return None
+    if not hasattr(args, "_reused_rows"):  # read once: --out may be the same file, rewritten as rows come
+        args._reused_rows = json.loads(Path(args.reuse_transforms).read_text())["rows"]
+    return {r["method"]: r for r in args._reused_rows if r["scene"] == scene and str(r["overlap"]) == str(overlap)}
+
+
+def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs, extent, methods, run_dir, args,
+                 log, datasets=None, previous=None) -> list:
+    """One row per method. datasets: (A's, B's) TrainingData for the fine-tune columns (B's cameras
+    in B's moved frame); previous: {method: row} of an earlier run whose transforms are reused."""
     run_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for name in methods:
-        res = call_method(name, run_dir, timeout)
+        if previous and name in previous:
+            res = {**previous[name], "info": {**previous[name].get("info", {}), "reused_from_earlier_run": True}}
+        else:
+            res = call_method(name, run_dir, args.timeout)
         row = {**row_id, "method": name, "status": res.get("status", "ok"), "claimed_success": res.get("claimed_success"),
                "wall_s": res.get("wall_s"), "cpu_s": res.get("cpu_s"), "peak_rss_mb": res.get("peak_rss_mb"),
                "info": res.get("info", {})}
@@ -343,6 +382,10 @@ def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs
                 row["success"] = row["status"] == "ok" and all(err[k] < v for k, v in SUCCESS.items())
                 row["matrix"] = T.matrix().tolist()
                 row.update(fused_metrics(a, b, T, cams_a, cams_b, test_cams, test_imgs))
+                if args.finetune and datasets is not None:
+                    fused = fuse([a, b], [Sim3.identity(), T], mode="visibility", cameras=[cams_a, cams_b])
+                    row.update(finetuned_metrics(fused, datasets, [Sim3.identity(), T], args.finetune, test_cams,
+                                                 test_imgs))
         else:
             row["success"] = False
             if row["status"] == "ok":
@@ -350,6 +393,7 @@ def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs
         row["lpips"] = "n/a"
         log(f"  {row_id} {name:20s} {row['status'][:60]:60s} success={row.get('success')} "
             f"rot={row.get('rotation_deg', float('nan')):.3f} psnr={row.get('psnr', float('nan')):.2f} "
+            f"ft={row.get('psnr_ft', float('nan')):.2f} "
             f"wall={row.get('wall_s') or 0:.1f}s")
         rows.append(row)
     return rows
@@ -387,6 +431,9 @@ def real_scene_rows(scene: str, methods, args, log) -> tuple[list, dict]:
     info["models"] = {"all": meta_u, "A": meta_a}
     info["upper_bound"] = image_metrics(upper, test_cams, test_imgs)
     info["A_alone"] = image_metrics(model_a, test_cams, test_imgs)
+    if args.finetune and not args.train_only:  # the same extra iterations for the upper bound: a fair reference
+        info["upper_bound_finetuned"] = finetuned_metrics(upper, [data.subset(sp["all"])], None, args.finetune,
+                                                          test_cams, test_imgs)
     log(f"[{scene}] upper bound {info['upper_bound']}, A alone {info['A_alone']}")
     if args.train_only:
         for level in SPLITS:
@@ -405,13 +452,14 @@ def real_scene_rows(scene: str, methods, args, log) -> tuple[list, dict]:
         cams_b = [G.apply_to_camera(data.cameras[i]) for i in sp[f"B_{level}"]]
         cams_a = [data.cameras[i] for i in sp["A"]]
         truth = G.inverse()
-        info[f"true_transform_fusion_{level}"] = fused_metrics(model_a, b_moved, truth, cams_a, cams_b, test_cams,
-                                                                test_imgs)
+        datasets = (data.subset(sp["A"]), TrainingData(cams_b, [data.images[i] for i in sp[f"B_{level}"]]))
+        info[f"true_transform_fusion_{level}"] = reference_fusion(model_a, b_moved, truth, cams_a, cams_b, test_cams,
+                                                                  test_imgs, datasets, args)
         run_dir = CACHE / "runs" / f"{scene}_{level}"
         write_run_inputs(run_dir, model_a, b_moved, cams_a, cams_b)
         row_id = {"scene": scene, "overlap": level, "random_scale": s}
         rows += evaluate_row(row_id, model_a, b_moved, truth, cams_a, cams_b, test_cams, test_imgs, cam_extent, methods,
-                             run_dir, args.timeout, log)
+                             run_dir, args, log, datasets, previous_rows(args, scene, level))
     return rows, info
 
 
@@ -425,7 +473,13 @@ def demo_rows(overlaps, methods, args, log, n_gaussians=40000, width=256) -> tup
         with torch.no_grad():
             test_imgs = [render(d["scene"], c, backend="numba").rgb for c in test_cams]
         extent = float(d["meta"]["extent"])
-        true_fused = fused_metrics(d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams, test_imgs)
+        # the demo's "images": renders of the full scene at each model's cameras (B's moved into A's frame)
+        with torch.no_grad():
+            imgs = [[render(d["scene"], c, backend="numba").rgb for c in cams]
+                    for cams in (d["cams_a"], [d["truth"].apply_to_camera(c) for c in d["cams_b"]])]
+        datasets = (TrainingData(d["cams_a"], imgs[0]), TrainingData(d["cams_b"], imgs[1]))
+        true_fused = reference_fusion(d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams,
+                                      test_imgs, datasets, args)
         info[f"overlap_{ov}"] = {"upper_bound_true_transform_fusion": true_fused,
                                  "A_alone": image_metrics(d["model_a"], test_cams, test_imgs),
                                  "gaussians": [len(d["model_a"]), len(d["model_b"])]}
@@ -433,7 +487,7 @@ def demo_rows(overlaps, methods, args, log, n_gaussians=40000, width=256) -> tup
         write_run_inputs(run_dir, d["model_a"], d["model_b"], d["cams_a"], d["cams_b"])
         row_id = {"scene": "demo", "overlap": ov}
         rows += evaluate_row(row_id, d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams,
-                             test_imgs, extent, methods, run_dir, args.timeout, log)
+                             test_imgs, extent, methods, run_dir, args, log, datasets, previous_rows(args, "demo", ov))
     return rows, info
 
 
@@ -445,13 +499,14 @@ def _f(x, fmt):
 
 
 def markdown(rows, infos, machine) -> str:
-    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | rot (deg) | trans (% ext) | scale (%) | "
+    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot (deg) | trans (% ext) | scale (%) | "
              "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
-            f"{r.get('lpips', 'n/a')} | {_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('rotation_deg'), '.3f')} | "
+            f"{r.get('lpips', 'n/a')} | {_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
+            f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
             f"{'yes' if r.get('success') else 'no'} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "
@@ -466,6 +521,11 @@ def main(argv=None):
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--iterations", type=int, help="override the training iterations")
     ap.add_argument("--train-only", action="store_true")
+    ap.add_argument("--finetune", type=int, default=500, metavar="N",
+                    help="also fine-tune each fused model N iterations on A's and B's training images (0: off)")
+    ap.add_argument("--reuse-transforms", metavar="JSON",
+                    help="take each method's transform, timings and memory from this earlier result file instead of "
+                         "running the methods again (only the evaluation is redone)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per method and row")
     ap.add_argument("--out", default=str(HERE / "results" / "paper_table"))
     ap.add_argument("--method", help=argparse.SUPPRESS)
@@ -487,6 +547,7 @@ def main(argv=None):
     rows, infos = [], {}
     t0 = time.perf_counter()
     if args.smoke:
+        args.finetune = min(args.finetune, 20)
         methods = [m for m in methods if m in ("photoreg_no_refine", "icp_from_coarse", "icp_identity")]
         r, i = demo_rows([0.3], methods, args, log, n_gaussians=6000, width=128)
         rows += r

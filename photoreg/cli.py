@@ -59,6 +59,28 @@ def _load_sim3_json(path):
         raise InputError(path, f'"matrix" is not a valid similarity transform: {e}') from None
 
 
+def load_registration_transforms(path) -> list:
+    """Each model's Sim3 into the first model's frame from a registration.json (`photoreg register`)."""
+    from .geometry.sim3 import Sim3
+
+    from .io.cameras import _load_json, _matrix
+
+    data = _load_json(path)
+    models = data.get("models") if isinstance(data, dict) else None
+    if not isinstance(models, list) or not models or not all(isinstance(m, dict) for m in models):
+        raise InputError(path, 'expected a registration.json with a "models" list (written by photoreg register)')
+    out = []
+    for i, m in enumerate(models):
+        if m.get("matrix") is None:
+            raise InputError(path, f"model {i} ({m.get('file', '?')}) has no transform: it was not registered")
+        M = _matrix(path, f"model {i}", m["matrix"], "matrix", (4, 4))
+        try:
+            out.append(Sim3.from_matrix(M))
+        except (ValueError, TypeError, OverflowError) as e:
+            raise InputError(path, f"model {i}: \"matrix\" is not a valid similarity transform: {e}") from None
+    return out
+
+
 def _print(args, text: str, payload=None):
     if getattr(args, "json", False):
         print(json.dumps(payload if payload is not None else {"message": text}, indent=2))

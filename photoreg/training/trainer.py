@@ -241,7 +241,9 @@ def train_model(data: TrainingData, config: TrainConfig | None = None, *, init: 
     extent = camera_extent(data.cameras)
     if init is None:
         init, how = initial_model(data, cfg)
-    else:
+        sh_start = 0
+    else:  # a given model keeps the SH bands it has learned active from the first step
+        sh_start = min(init.sh_degree, cfg.sh_degree)
         init, how = init.with_sh_degree(cfg.sh_degree), "given model"
     params = {k: v.detach().to(torch.float32).clone().requires_grad_(True) for k, v in init.tensors().items()}
     lrs = {"means": cfg.lr_means * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
@@ -263,7 +265,7 @@ def train_model(data: TrainingData, config: TrainConfig | None = None, *, init: 
             order = list(rng.permutation(len(data)))
         i = order.pop()
         cam, gt = data.cameras[i], data.images[i]
-        sh_active = min(cfg.sh_degree, (step - 1) // sh_every)
+        sh_active = min(cfg.sh_degree, sh_start + (step - 1) // sh_every)
         opt.lrs["means"] = cfg.lr_means * extent * math.exp(decay * min(1.0, (step - 1) / max(1, cfg.iterations - 1)))
         rgb, p = render_train(params, cam, sh_active, bg)
         l1 = (rgb - gt).abs().mean()
@@ -289,7 +291,7 @@ def train_model(data: TrainingData, config: TrainConfig | None = None, *, init: 
         if callback is not None:
             callback(step, lv, params)
     bar.close()
-    sh_final = min(cfg.sh_degree, (cfg.iterations - 1) // sh_every)
+    sh_final = min(cfg.sh_degree, sh_start + (cfg.iterations - 1) // sh_every)
     model = GaussianModel(**{k: v.detach() for k, v in params.items()}).with_sh_degree(sh_final)
     result = TrainResult(model=model, cameras=list(data.cameras), losses=losses, densify_log=strategy.log,
                          seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0,
