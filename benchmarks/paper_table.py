@@ -20,9 +20,9 @@ Every method runs in its own subprocess (wall time, CPU time and peak RSS measur
 same files; each method's transform T is fused as photoreg fuses models that come with cameras
 (visibility fusion, registration/fuse.py) and, as the paper did, by concatenating A and T(B); both
 are evaluated on the held-out images (PSNR, SSIM; LPIPS n/a: no backbone weights here). "+ft": the
-visibility-fused model after photoreg's fine-tune (training/finetune.py, --finetune N iterations) on
-A's and B's training images, B's cameras moved by the method's T; the upper bound and the
-true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
+visibility-fused model after photoreg's fine-tune (registration/finetune.py, --finetune N iterations)
+on A's and B's training images, started from the method's T and refining it; "rot +ft" its rotation
+error after. The upper bound and the true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
 scale of the truth.
 
 Writes benchmarks/results/paper_table.json and .md.
@@ -327,23 +327,27 @@ def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
     return {**vis, "psnr_concat": cat["psnr"], "ssim_concat": cat["ssim"]}
 
 
-def finetuned_metrics(model, datasets, transforms, iterations, test_cams, test_imgs) -> dict:
-    """Held-out metrics of `model` after photoreg's fine-tune on every dataset's images
-    (dataset i's cameras moved into A's frame by transforms[i])."""
-    from photoreg.training.finetune import finetune
+def finetuned_metrics(models, transforms, datasets, iterations, test_cams, test_imgs, truth=None, extent=None) -> dict:
+    """Held-out metrics after photoreg's fine-tune (registration/finetune.py) of the models and
+    transforms on every dataset's images; with `truth`, the errors of the fine-tuned transform."""
+    from photoreg.registration.finetune import FinetuneConfig, finetune
 
-    t0 = time.perf_counter()
-    res = finetune(model, datasets, transforms, iterations=iterations, seed=0)
+    res = finetune(models, transforms, datasets, config=FinetuneConfig(iterations=iterations))
     m = image_metrics(res.model, test_cams, test_imgs)
-    return {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": time.perf_counter() - t0}
+    out = {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": res.seconds}
+    if truth is not None:
+        err = transform_errors(res.transforms[-1], truth, models[-1].means, extent)
+        out.update({f"{k}_ft": v for k, v in err.items()})
+        out["success_ft"] = all(err[k] < v for k, v in SUCCESS.items())
+    return out
 
 
-def reference_fusion(a, b, truth, cams_a, cams_b, test_cams, test_imgs, datasets, args) -> dict:
+def reference_fusion(a, b, truth, cams_a, cams_b, test_cams, test_imgs, datasets, args, extent) -> dict:
     """A and B fused with the true transform (and fine-tuned, when the table has that column)."""
     out = fused_metrics(a, b, truth, cams_a, cams_b, test_cams, test_imgs)
     if args.finetune:
-        fused = fuse([a, b], [Sim3.identity(), truth], mode="visibility", cameras=[cams_a, cams_b])
-        out.update(finetuned_metrics(fused, datasets, [Sim3.identity(), truth], args.finetune, test_cams, test_imgs))
+        out.update(finetuned_metrics([a, b], [Sim3.identity(), truth], datasets, args.finetune, test_cams, test_imgs,
+                                     truth, extent))
     return out
 
 
@@ -383,9 +387,8 @@ def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs
                 row["matrix"] = T.matrix().tolist()
                 row.update(fused_metrics(a, b, T, cams_a, cams_b, test_cams, test_imgs))
                 if args.finetune and datasets is not None:
-                    fused = fuse([a, b], [Sim3.identity(), T], mode="visibility", cameras=[cams_a, cams_b])
-                    row.update(finetuned_metrics(fused, datasets, [Sim3.identity(), T], args.finetune, test_cams,
-                                                 test_imgs))
+                    row.update(finetuned_metrics([a, b], [Sim3.identity(), T], datasets, args.finetune, test_cams,
+                                                 test_imgs, truth, extent))
         else:
             row["success"] = False
             if row["status"] == "ok":
@@ -393,7 +396,7 @@ def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs
         row["lpips"] = "n/a"
         log(f"  {row_id} {name:20s} {row['status'][:60]:60s} success={row.get('success')} "
             f"rot={row.get('rotation_deg', float('nan')):.3f} psnr={row.get('psnr', float('nan')):.2f} "
-            f"ft={row.get('psnr_ft', float('nan')):.2f} "
+            f"ft={row.get('psnr_ft', float('nan')):.2f} rot_ft={row.get('rotation_deg_ft', float('nan')):.3f} "
             f"wall={row.get('wall_s') or 0:.1f}s")
         rows.append(row)
     return rows
@@ -432,7 +435,7 @@ def real_scene_rows(scene: str, methods, args, log) -> tuple[list, dict]:
     info["upper_bound"] = image_metrics(upper, test_cams, test_imgs)
     info["A_alone"] = image_metrics(model_a, test_cams, test_imgs)
     if args.finetune and not args.train_only:  # the same extra iterations for the upper bound: a fair reference
-        info["upper_bound_finetuned"] = finetuned_metrics(upper, [data.subset(sp["all"])], None, args.finetune,
+        info["upper_bound_finetuned"] = finetuned_metrics([upper], [None], [data.subset(sp["all"])], args.finetune,
                                                           test_cams, test_imgs)
     log(f"[{scene}] upper bound {info['upper_bound']}, A alone {info['A_alone']}")
     if args.train_only:
@@ -454,7 +457,7 @@ def real_scene_rows(scene: str, methods, args, log) -> tuple[list, dict]:
         truth = G.inverse()
         datasets = (data.subset(sp["A"]), TrainingData(cams_b, [data.images[i] for i in sp[f"B_{level}"]]))
         info[f"true_transform_fusion_{level}"] = reference_fusion(model_a, b_moved, truth, cams_a, cams_b, test_cams,
-                                                                  test_imgs, datasets, args)
+                                                                  test_imgs, datasets, args, cam_extent)
         run_dir = CACHE / "runs" / f"{scene}_{level}"
         write_run_inputs(run_dir, model_a, b_moved, cams_a, cams_b)
         row_id = {"scene": scene, "overlap": level, "random_scale": s}
@@ -479,7 +482,7 @@ def demo_rows(overlaps, methods, args, log, n_gaussians=40000, width=256) -> tup
                     for cams in (d["cams_a"], [d["truth"].apply_to_camera(c) for c in d["cams_b"]])]
         datasets = (TrainingData(d["cams_a"], imgs[0]), TrainingData(d["cams_b"], imgs[1]))
         true_fused = reference_fusion(d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"], test_cams,
-                                      test_imgs, datasets, args)
+                                      test_imgs, datasets, args, extent)
         info[f"overlap_{ov}"] = {"upper_bound_true_transform_fusion": true_fused,
                                  "A_alone": image_metrics(d["model_a"], test_cams, test_imgs),
                                  "gaussians": [len(d["model_a"]), len(d["model_b"])]}
@@ -499,14 +502,14 @@ def _f(x, fmt):
 
 
 def markdown(rows, infos, machine) -> str:
-    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot (deg) | trans (% ext) | scale (%) | "
+    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | rot (deg) | trans (% ext) | scale (%) | "
              "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
             f"{r.get('lpips', 'n/a')} | {_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
-            f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg'), '.3f')} | "
+            f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
             f"{'yes' if r.get('success') else 'no'} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "

@@ -24,6 +24,7 @@ from .rendering import RenderOutput, render
 from .io import load_model, read_cameras, save_model, write_cameras_json
 from .registration.pipeline import RegistrationConfig, RegistrationResult, register
 from .registration.multi import MultiConfig, MultiRegistrationResult, register_many
+from .registration.finetune import FinetuneConfig, FinetuneResult, finetune
 
 
 def train(*args, **kwargs):
@@ -34,8 +35,8 @@ def train(*args, **kwargs):
 
 
 __all__ = [
-    "Camera", "GaussianModel", "InputError", "ModelsLeftOut", "MultiConfig", "MultiRegistrationResult",
+    "Camera", "FinetuneConfig", "FinetuneResult", "GaussianModel", "InputError", "ModelsLeftOut", "MultiConfig", "MultiRegistrationResult",
     "PhotoregError", "RegistrationConfig", "RegistrationFailed", "RegistrationResult", "RenderOutput", "Sim3",
-    "load_model", "read_cameras", "register", "register_many", "render", "save_model", "train", "transform_model",
+    "finetune", "load_model", "read_cameras", "register", "register_many", "render", "save_model", "train", "transform_model",
     "umeyama", "write_cameras_json",
 ]

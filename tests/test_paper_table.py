@@ -42,6 +42,8 @@ def test_smoke_run(tmp_path, monkeypatch):
     assert set(rows) == {"photoreg_no_refine", "icp_from_coarse", "icp_identity"}
     p = rows["photoreg_no_refine"]
     assert p["status"] == "ok" and p["success"] and p["rotation_deg"] < 2.0 and p["psnr"] > 15 and p["psnr_concat"] > 15
+    assert p["psnr_ft"] > p["psnr"]  # the fine-tune on A's and B's images (20 steps here) helps a good transform
+    assert "psnr_ft" in data["scenes"]["demo"]["overlap_0.3"]["upper_bound_true_transform_fusion"]
     assert all(r["lpips"] == "n/a" for r in rows.values())
     for name in ("icp_from_coarse", "icp_identity"):  # run, or say why not (open3d-cpu is optional)
         assert rows[name]["status"] == "ok" or rows[name]["status"].startswith("not available here")

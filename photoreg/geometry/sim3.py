@@ -85,16 +85,19 @@ class Sim3:
         out = self.scale * (points.to(torch.float64) @ self.R.T) + self.t
         return out.to(points.dtype)
 
-    def apply_to_camera(self, camera):
+    def apply_to_camera(self, camera, *, differentiable: bool = False):
         """The camera that sees the transformed world exactly as `camera` saw the original.
 
         Camera frames are scaled with the world, so images are identical and depths scale by s.
+        differentiable=True keeps the graph to this transform's tensors (the pose then carries gradients).
         """
         from dataclasses import replace
 
         R_new = camera.R @ self.R.T
         t_new = self.scale * camera.t - R_new @ self.t
-        return replace(camera, R=R_new.detach(), t=t_new.detach())
+        if not differentiable:
+            R_new, t_new = R_new.detach(), t_new.detach()
+        return replace(camera, R=R_new, t=t_new)
 
     def apply_to_model(self, model):
         from .transform import transform_model

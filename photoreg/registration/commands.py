@@ -106,8 +106,91 @@ def cmd_register(args) -> int:
     return 0
 
 
+def cmd_finetune(args) -> int:
+    import numpy as np
+    import torch
+
+    from ..cli import load_registration_transforms
+    from ..eval.metrics import psnr
+    from ..geometry.sim3 import Sim3
+    from ..io import write_cameras_json
+    from ..rendering import render
+    from ..training.data import load_training_data
+    from .finetune import FinetuneConfig, combine_data, finetune
+    from .fuse import fuse, fusion_summary
+
+    if args.iterations < 1:
+        raise InputError("--iterations", "must be at least 1")
+    if args.width < 0:
+        raise InputError("--width", "must be 0 (the cameras' own width) or positive")
+    if len(args.models) != len(args.data):
+        raise InputError(None, f"{len(args.models)} models but {len(args.data)} --data folders (one per model, "
+                               "in the same order)")
+    transforms = [Sim3.identity()] * len(args.models)
+    if args.registration:
+        transforms = load_registration_transforms(args.registration)
+        files = [m.get("file") for m in json.loads(Path(args.registration).read_text())["models"]]
+        if len(transforms) != len(args.models):
+            raise InputError(args.registration, f"has {len(transforms)} models but {len(args.models)} were given")
+        for f, p in zip(files, args.models):
+            if f and Path(f).name != Path(p).name:
+                raise InputError(args.registration, f"lists {Path(f).name} where {Path(p).name} was given "
+                                                    "(give the models in registration.json's order)")
+    for d in args.data:
+        if not Path(d).is_dir():
+            raise InputError(d, "not a folder")
+    outdir = _prepare_outdir(args.output, list(args.models) + ([args.registration] if args.registration else []),
+                             args.overwrite, create=False)
+    cams_path = outdir / "cameras.json"
+    if cams_path.exists() and not args.overwrite:
+        raise InputError(cams_path, "output exists (use --overwrite to replace it)")
+    models, checks, notes = load_models(args.models)
+    datasets = [load_training_data(data=d, width=args.width or None, load_points=False, progress=not args.quiet)
+                for d in args.data]
+    cfg = FinetuneConfig(iterations=args.iterations, refine_transforms=not args.fixed_transforms, seed=args.seed,
+                         progress=not args.quiet)
+    result = finetune(models, transforms, datasets, config=cfg)
+
+    def image_psnr(model, Ts):
+        data = combine_data(datasets, Ts)
+        with torch.no_grad():
+            return float(np.mean([psnr(render(model, c).rgb, img) for c, img in zip(data.cameras, data.images)]))
+
+    before = image_psnr(fuse(models, transforms, mode="visibility", cameras=[d.cameras for d in datasets]),
+                        transforms)
+    after = image_psnr(result.model, result.transforms)
+    doc = {"models": [{"file": Path(p).name, "path": str(Path(p).resolve()), **T.to_dict(), "input_check": c.to_dict()}
+                      for p, T, c in zip(args.models, result.transforms, checks)],
+           "finetune": {**result.to_dict(), "images": sum(len(d) for d in datasets), "psnr_images_before": before,
+                        "psnr_images_after": after, "data": [str(Path(d).resolve()) for d in args.data],
+                        "registration": str(Path(args.registration).resolve()) if args.registration else None},
+           "fusion": fusion_summary("visibility", models, result.model)}
+    if notes:
+        doc["notes"] = notes
+    _write_outputs(outdir, doc, result.model)
+    write_cameras_json(combine_data(datasets, result.transforms).cameras, cams_path)
+    if args.json:
+        print(json.dumps(doc, indent=2, default=float))
+    else:
+        ch = doc["finetune"]["transform_change"]
+        lines = [f"fine-tuned {len(models)} models on {doc['finetune']['images']} images, {args.iterations} iterations "
+                 f"in {result.seconds:.1f} s; PSNR on those images {before:.2f} -> {after:.2f} dB"]
+        for k in range(1, len(models)):
+            lines.append(f"  {Path(args.models[k]).name}: transform moved by {ch[k]['rotation_deg']:.3f} deg, "
+                         f"{100 * ch[k]['translation_frac']:.3f} % of the extent, scale {100 * ch[k]['scale_rel']:.3f} %")
+        lines.append(f"  wrote {outdir}/fused.ply ({len(result.model)} Gaussians), registration.json, cameras.json")
+        print("\n".join(lines))
+    return 0
+
+
 def load_for_registration(paths):
-    """Load and validate the models of `photoreg register`: (model_a, model_b, checks, notes).
+    """Load and validate the two models of `photoreg register`: (model_a, model_b, checks, notes)."""
+    models, checks, notes = load_models(paths)
+    return models[0], models[1], checks, notes
+
+
+def load_models(paths):
+    """Load and validate models for registration: (models, checks, notes).
 
     Non-finite and degenerate Gaussians are dropped (counted, and reported on stderr); a model
     with fewer than MIN_REGISTER_GAUSSIANS usable Gaussians is an InputError naming its file.
@@ -126,7 +209,7 @@ def load_for_registration(paths):
         notes.append(note)
     for line in notes:
         print(f"photoreg: warning: {line}", file=sys.stderr)
-    return models[0], models[1], checks, notes
+    return models, checks, notes
 
 
 def _write_outputs(outdir: Path, doc: dict, fused) -> None:
@@ -254,6 +337,24 @@ def add_commands(sub) -> None:
     add_register_options(s)
     _common(s)
     s.set_defaults(func=cmd_register)
+
+    s = sub.add_parser("finetune", help="fine-tune registered models and their transforms on the images they were "
+                                        "built from, and write the fused model")
+    s.add_argument("models", nargs="+", help="the input models of photoreg register, in the same order")
+    s.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="images + cameras of one model, in that model's frame (a folder as for photoreg train); "
+                        "once per model, in the same order")
+    s.add_argument("--registration", help="registration.json of photoreg register: each model's transform into the "
+                                          "first model's frame (without it, the models are already in one frame)")
+    s.add_argument("-o", "--output", required=True, help="output directory (fused.ply, registration.json, cameras.json)")
+    s.add_argument("--iterations", type=int, default=500)
+    s.add_argument("--width", type=int, default=200, help="image width in pixels (0: the cameras' own width)")
+    s.add_argument("--fixed-transforms", action="store_true", help="keep the transforms, fine-tune only the Gaussians")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.add_argument("--json", action="store_true", help="print registration.json")
+    s.set_defaults(func=cmd_finetune)
 
     s = sub.add_parser("demo", help="built-in demonstration on a procedural room with a known transform")
     s.add_argument("--overlap", type=float, default=0.5)

@@ -1,4 +1,4 @@
-"""CLI: ``photoreg train DATA -o MODEL.ply`` and ``photoreg finetune FUSED.ply --data DIR ... -o OUT.ply``."""
+"""CLI: ``photoreg train DATA -o MODEL.ply``."""
 
 from __future__ import annotations
 
@@ -30,21 +30,6 @@ def add_commands(sub) -> None:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_train)
 
-    f = sub.add_parser("finetune", help="fine-tune a fused model on the images every input model was built from")
-    f.add_argument("model", help="the fused model (e.g. OUTDIR/fused.ply of photoreg register)")
-    f.add_argument("--data", action="append", required=True, metavar="DIR",
-                   help="images + cameras of one input model, in that model's frame (a folder as for photoreg train); "
-                        "once per model, in registration.json's order")
-    f.add_argument("--registration", help="registration.json: moves each --data's cameras into the first model's "
-                                          "frame (without it, every --data is already in that frame)")
-    f.add_argument("-o", "--output", required=True, help="model file to write (.ply, .splat, .spz)")
-    f.add_argument("--iterations", type=int, default=500)
-    f.add_argument("--width", type=int, default=200, help="image width in pixels (0: the cameras' own width)")
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--overwrite", action="store_true")
-    f.add_argument("--quiet", action="store_true", help="no progress bar")
-    f.add_argument("--json", action="store_true")
-    f.set_defaults(func=cmd_finetune)
 
 
 def cmd_train(args) -> int:
@@ -88,47 +73,3 @@ def cmd_train(args) -> int:
               f"training-view PSNR {quality['psnr']:.2f} dB, SSIM {quality['ssim']:.3f}; init: {result.config['init']}")
     return 0
 
-
-def cmd_finetune(args) -> int:
-    from ..cli import check_output, load_registration_transforms
-    from ..io import load_model, save_model, write_cameras_json
-    from ..io.validate import clean_model
-    from .data import load_training_data
-    from .finetune import combine_data, finetune
-    from .trainer import evaluate
-
-    if args.iterations < 1:
-        raise InputError("--iterations", "must be at least 1")
-    if args.width < 0:
-        raise InputError("--width", "must be 0 (the cameras' own width) or positive")
-    out = check_output(args.output, inputs=[args.model], overwrite=args.overwrite)
-    cams_out = out.with_name("cameras.json")
-    check_output(cams_out, inputs=[Path(d) / "cameras.json" for d in args.data], overwrite=args.overwrite)
-    transforms = load_registration_transforms(args.registration) if args.registration else None
-    if transforms is not None and len(transforms) != len(args.data):
-        raise InputError(args.registration, f"has {len(transforms)} models but {len(args.data)} --data folders were given "
-                                            "(one per model, in the same order)")
-    for d in args.data:
-        if not Path(d).is_dir():
-            raise InputError(d, "not a folder")
-    model, _ = clean_model(load_model(args.model), args.model, min_gaussians=1)
-    datasets = [load_training_data(data=d, width=args.width or None, load_points=False, progress=not args.quiet)
-                for d in args.data]
-    data = combine_data(datasets, transforms)
-    before = evaluate(model, data.cameras, data.images)
-    result = finetune(model, datasets, transforms, iterations=args.iterations, seed=args.seed,
-                      progress=not args.quiet)
-    after = evaluate(result.model, data.cameras, data.images)
-    save_model(result.model, out)
-    write_cameras_json(data.cameras, cams_out)
-    payload = {"model": str(out), "cameras": str(cams_out), "gaussians": len(result.model), "images": len(data),
-               "iterations": args.iterations, "seconds": round(result.seconds, 1),
-               "train_psnr_before": round(before["psnr"], 2), "train_psnr_after": round(after["psnr"], 2)}
-    if args.json:
-        print(json.dumps(payload, indent=2))
-    else:
-        print(f"wrote {out} ({len(result.model)} Gaussians) and {cams_out} (all {len(data)} cameras in the first "
-              f"model's frame)")
-        print(f"{args.iterations} iterations in {result.seconds:.1f} s; PSNR on these images "
-              f"{before['psnr']:.2f} -> {after['psnr']:.2f} dB")
-    return 0
