@@ -187,3 +187,23 @@ def test_cli_finetune_after_register(tmp_path, two_robots, capsys):
     into_input = args[:args.index("-o") + 1] + [str(tmp_path)] + args[args.index("-o") + 2:]
     assert cli.main(into_input + ["--overwrite"]) == 2 and "overwrite an input" in capsys.readouterr().err
     assert (out / "fused.ply").stat().st_mtime_ns == mtime
+
+
+def test_finetune_corrects_every_transform_of_three_models(two_robots):
+    """A third robot in its own frame, between the other two: both moving transforms are corrected."""
+    r = two_robots
+    x = r["truth"].means[:, 0]
+    G3 = Sim3(f64(0.4), rotvec_to_matrix(f64([-1.0, 0.2, 0.3])), f64([-0.5, 0.3, 2.0]))
+    cams_c = _cams(np.linspace(-0.4, 0.4, 5), "c")
+    with torch.no_grad():
+        data_c = TrainingData([G3.apply_to_camera(c) for c in cams_c],
+                              [render(r["truth"], c, backend="numba").rgb.float() for c in cams_c])
+    model_c = G3.apply_to_model(r["truth"].subset(x.abs() < 0.8))
+    err_c = Sim3(f64(0.985), rotvec_to_matrix(f64([math.radians(1.2), 0.0, 0.0])), f64([0.0, 0.02, -0.02]))
+    starts = [None, ERROR @ G.inverse(), err_c @ G3.inverse()]
+    res = finetune([r["a"], r["b"], model_c], starts, [r["data_a"], r["data_b"], data_c],
+                   config=FinetuneConfig(iterations=200))
+    for k, truth in ((1, G.inverse()), (2, G3.inverse())):
+        e0 = transform_errors(starts[k], truth, r["truth"].means, 4.0)
+        e1 = transform_errors(res.transforms[k], truth, r["truth"].means, 4.0)
+        assert e1["rotation_deg"] < 0.05 * e0["rotation_deg"] and e1["scale_rel"] < 0.05 * e0["scale_rel"], (k, e0, e1)
