@@ -19,7 +19,7 @@ reference images renders of the full scene, upper bound = A and B fused with the
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
 same files; each method's transform T is fused as photoreg fuses models that come with cameras
 (visibility fusion, registration/fuse.py) and, as the paper did, by concatenating A and T(B); both
-are evaluated on the held-out images (PSNR, SSIM; LPIPS n/a: no backbone weights here). "+ft": the
+are evaluated on the held-out images (PSNR, SSIM; LPIPS with --lpips-net/--lpips-lin, else n/a). "+ft": the
 visibility-fused model after photoreg's fine-tune (registration/finetune.py, --finetune N iterations)
 on A's and B's training images, started from the method's T and refining it; "rot +ft" its rotation
 error after. The upper bound and the true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
@@ -308,14 +308,19 @@ def call_method(name: str, run_dir: Path, timeout: float) -> dict:
 # --------------------------------------------------------------------------------------------
 # evaluation
 # --------------------------------------------------------------------------------------------
+LPIPS_METRIC = None  # photoreg.eval.lpips.LPIPS when --lpips-net and --lpips-lin are given
+
+
 @torch.no_grad()
 def image_metrics(model: GaussianModel, cameras, images) -> dict:
-    ps, ss = [], []
+    ps, ss, lp = [], [], []
     for cam, img in zip(cameras, images):
         out = render(model, cam, backend="numba").rgb
         ps.append(psnr(out, img))
         ss.append(ssim(out, img))
-    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss))}
+        if LPIPS_METRIC is not None:
+            lp.append(LPIPS_METRIC(out.clamp(0, 1), img))
+    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), **({"lpips": float(np.mean(lp))} if lp else {})}
 
 
 def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
@@ -334,7 +339,8 @@ def finetuned_metrics(models, transforms, datasets, iterations, test_cams, test_
 
     res = finetune(models, transforms, datasets, config=FinetuneConfig(iterations=iterations))
     m = image_metrics(res.model, test_cams, test_imgs)
-    out = {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": res.seconds}
+    out = {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": res.seconds,
+           **({"lpips_ft": m["lpips"]} if "lpips" in m else {})}
     if truth is not None:
         err = transform_errors(res.transforms[-1], truth, models[-1].means, extent)
         out.update({f"{k}_ft": v for k, v in err.items()})
@@ -393,7 +399,7 @@ def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs
             row["success"] = False
             if row["status"] == "ok":
                 row["status"] = "failed: no transform"
-        row["lpips"] = "n/a"
+        row.setdefault("lpips", "n/a")
         log(f"  {row_id} {name:20s} {row['status'][:60]:60s} success={row.get('success')} "
             f"rot={row.get('rotation_deg', float('nan')):.3f} psnr={row.get('psnr', float('nan')):.2f} "
             f"ft={row.get('psnr_ft', float('nan')):.2f} rot_ft={row.get('rotation_deg_ft', float('nan')):.3f} "
@@ -508,7 +514,8 @@ def markdown(rows, infos, machine) -> str:
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
-            f"{r.get('lpips', 'n/a')} | {_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
+            f"{_f(r['lpips'], '.3f') if isinstance(r.get('lpips'), float) else r.get('lpips', 'n/a')} | "
+            f"{_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
             f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
@@ -529,6 +536,9 @@ def main(argv=None):
     ap.add_argument("--reuse-transforms", metavar="JSON",
                     help="take each method's transform, timings and memory from this earlier result file instead of "
                          "running the methods again (only the evaluation is redone)")
+    ap.add_argument("--lpips-net", metavar="PTH", help="torchvision alexnet weights (alexnet-owt-7be5be79.pth), "
+                                                       "with --lpips-lin: adds LPIPS (otherwise the column says n/a)")
+    ap.add_argument("--lpips-lin", metavar="PTH", help="the lpips package's alex.pth (version 0.1)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per method and row")
     ap.add_argument("--out", default=str(HERE / "results" / "paper_table"))
     ap.add_argument("--method", help=argparse.SUPPRESS)
@@ -538,6 +548,17 @@ def main(argv=None):
         res = run_method(args.method, Path(args.run_dir))
         Path(args.run_dir, f"result_{args.method}.json").write_text(json.dumps(res))
         return 0
+    if bool(args.lpips_net) != bool(args.lpips_lin):
+        ap.error("--lpips-net and --lpips-lin go together")
+    if args.lpips_net:
+        from photoreg.errors import InputError
+        from photoreg.eval.lpips import LPIPS
+
+        global LPIPS_METRIC
+        try:
+            LPIPS_METRIC = LPIPS.from_files(args.lpips_net, args.lpips_lin)
+        except InputError as e:
+            ap.error(str(e))
     methods = args.methods.split(",")
     log_lines = []
 

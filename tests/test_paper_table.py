@@ -33,10 +33,19 @@ def test_splits_hold_out_a_fifth_and_overlap_as_designed():
 
 
 def test_smoke_run(tmp_path, monkeypatch):
+    """The CI-sized table, with LPIPS from randomly initialised weights (the real ones are not on this machine)."""
+    from test_lpips import _random_weights
+
+    import torch
+
     monkeypatch.setenv("PHOTOREG_CACHE", str(tmp_path / "cache"))
+    net, lin = _random_weights()
+    torch.save(net, tmp_path / "alexnet.pth")
+    torch.save(lin, tmp_path / "alex.pth")
     pt = _load()
     out = tmp_path / "table"
-    assert pt.main(["--smoke", "--out", str(out)]) == 0
+    assert pt.main(["--smoke", "--out", str(out), "--lpips-net", str(tmp_path / "alexnet.pth"),
+                    "--lpips-lin", str(tmp_path / "alex.pth")]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
     rows = {r["method"]: r for r in data["rows"]}
     assert set(rows) == {"photoreg_no_refine", "icp_from_coarse", "icp_identity"}
@@ -44,7 +53,8 @@ def test_smoke_run(tmp_path, monkeypatch):
     assert p["status"] == "ok" and p["success"] and p["rotation_deg"] < 2.0 and p["psnr"] > 15 and p["psnr_concat"] > 15
     assert p["psnr_ft"] > p["psnr"]  # the fine-tune on A's and B's images (20 steps here) helps a good transform
     assert "psnr_ft" in data["scenes"]["demo"]["overlap_0.3"]["upper_bound_true_transform_fusion"]
-    assert all(r["lpips"] == "n/a" for r in rows.values())
+    assert all(isinstance(r["lpips"], float) and r["lpips"] > 0 for r in rows.values())
+    assert rows["photoreg_no_refine"]["lpips"] < rows["icp_identity"]["lpips"]  # the registered fusion looks closer
     for name in ("icp_from_coarse", "icp_identity"):  # run, or say why not (open3d-cpu is optional)
         assert rows[name]["status"] == "ok" or rows[name]["status"].startswith("not available here")
     assert "| demo | 0.3 | photoreg_no_refine |" in out.with_suffix(".md").read_text()
