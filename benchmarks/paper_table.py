@@ -508,15 +508,16 @@ def _f(x, fmt):
 
 
 def markdown(rows, infos, machine) -> str:
-    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | rot (deg) | trans (% ext) | scale (%) | "
+    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | success +ft | rot (deg) | trans (% ext) | scale (%) | "
              "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
             f"{_f(r['lpips'], '.3f') if isinstance(r.get('lpips'), float) else r.get('lpips', 'n/a')} | "
             f"{_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
-            f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | {_f(r.get('rotation_deg'), '.3f')} | "
+            f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | "
+            f"{'–' if 'success_ft' not in r else 'yes' if r['success_ft'] else 'no'} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
             f"{'yes' if r.get('success') else 'no'} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "

@@ -169,10 +169,15 @@ def cmd_finetune(args) -> int:
         doc["notes"] = notes
     _write_outputs(outdir, doc, result.model)
     write_cameras_json(combine_data(datasets, result.transforms).cameras, cams_path)
+    ch = doc["finetune"]["transform_change"]
+    for k in range(1, len(models)):  # the fine-tune corrects; a large move means the registration (or data) was off
+        if ch[k]["rotation_deg"] > 2 or ch[k]["scale_rel"] > 0.02 or ch[k]["translation_frac"] > 0.02:
+            print(f"photoreg: warning: the fine-tune moved {Path(args.models[k]).name}'s transform by "
+                  f"{ch[k]['rotation_deg']:.2f} deg, scale {100 * ch[k]['scale_rel']:.1f} %: check that each --data "
+                  "folder holds that model's images and that the registration had succeeded", file=sys.stderr)
     if args.json:
         print(json.dumps(doc, indent=2, default=float))
     else:
-        ch = doc["finetune"]["transform_change"]
         lines = [f"fine-tuned {len(models)} models on {doc['finetune']['images']} images, {args.iterations} iterations "
                  f"in {result.seconds:.1f} s; PSNR on those images {before:.2f} -> {after:.2f} dB"]
         for k in range(1, len(models)):
