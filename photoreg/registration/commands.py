@@ -147,6 +147,9 @@ def cmd_finetune(args) -> int:
     models, checks, notes = load_models(args.models)
     datasets = [load_training_data(data=d, width=args.width or None, load_points=False, progress=not args.quiet)
                 for d in args.data]
+    for d, data in zip(args.data, datasets):
+        if len(data) == 0:
+            raise InputError(d, "no images with cameras in this folder")
     cfg = FinetuneConfig(iterations=args.iterations, refine_transforms=not args.fixed_transforms, seed=args.seed,
                          progress=not args.quiet)
     result = finetune(models, transforms, datasets, config=cfg)
