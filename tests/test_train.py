@@ -214,3 +214,19 @@ def test_cli_train_on_a_transforms_json_folder(tmp_path, scene):
     # refuses to overwrite; bad input is exit 2
     assert cli.main(["train", str(tmp_path / "data"), "-o", str(out), "--iterations", "1", "--quiet"]) == 2
     assert cli.main(["train", str(tmp_path / "nope"), "-o", str(tmp_path / "x.ply"), "--quiet"]) == 2
+
+
+def test_training_from_a_given_model_keeps_its_sh_bands_active(scene):
+    """Images rendered from a degree-3 model: training it from itself starts at ~0 loss only if every
+    SH band it has is used from the first step (a fresh model starts at degree 0)."""
+    model, cams, _ = scene
+    g = torch.Generator().manual_seed(2)
+    m3 = GaussianModel(model.means, model.quats, model.log_scales, model.opacity_logits,
+                       torch.cat([model.sh[:, :1], 0.8 * torch.randn(len(model), 15, 3, generator=g)], 1))
+    with torch.no_grad():
+        own = [render(m3, c, backend="numba").rgb.float() for c in cams]
+    losses = []
+    res = train_model(TrainingData(cams, own), TrainConfig(iterations=2, sh_degree=3, seed=0), init=m3,
+                      callback=lambda s, l, p: losses.append(l))
+    assert losses[0] < 2e-3, losses
+    assert res.model.sh_degree == 3
