@@ -53,8 +53,11 @@ def test_smoke_run(tmp_path, monkeypatch):
     assert p["status"] == "ok" and p["success"] and p["rotation_deg"] < 2.0 and p["psnr"] > 15 and p["psnr_concat"] > 15
     assert p["psnr_ft"] > p["psnr"]  # the fine-tune on A's and B's images (20 steps here) helps a good transform
     assert "psnr_ft" in data["scenes"]["demo"]["overlap_0.3"]["upper_bound_true_transform_fusion"]
-    assert all(isinstance(r["lpips"], float) and r["lpips"] > 0 for r in rows.values())
-    assert rows["photoreg_no_refine"]["lpips"] < rows["icp_identity"]["lpips"]  # the registered fusion looks closer
+    ran = {name: r for name, r in rows.items() if r["status"] == "ok"}  # open3d-cpu (ICP) is optional
+    assert all(isinstance(r["lpips"], float) and r["lpips"] > 0 for r in ran.values())
+    assert all(r["lpips"] == "n/a" for name, r in rows.items() if name not in ran)
+    if "icp_identity" in ran:
+        assert ran["photoreg_no_refine"]["lpips"] < ran["icp_identity"]["lpips"]  # the registered fusion looks closer
     for name in ("icp_from_coarse", "icp_identity"):  # run, or say why not (open3d-cpu is optional)
         assert rows[name]["status"] == "ok" or rows[name]["status"].startswith("not available here")
     assert "| demo | 0.3 | photoreg_no_refine |" in out.with_suffix(".md").read_text()
