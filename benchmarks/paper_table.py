@@ -40,7 +40,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -48,7 +47,6 @@ import photoreg  # noqa: E402,F401  (before torch: OMP_WAIT_POLICY)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from photoreg.camera import Camera
 from photoreg.eval.metrics import psnr, ssim, transform_errors
 from photoreg.geometry.sim3 import Sim3, umeyama
 from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
