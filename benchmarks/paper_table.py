@@ -357,11 +357,9 @@ def reference_fusion(a, b, truth, cams_a, cams_b, test_cams, test_imgs, datasets
 
 def previous_rows(args, scene, overlap) -> dict | None:
     """{method: row} of this scene and overlap in the --reuse-transforms file (None: run every method)."""
-    if not args.reuse_transforms:
+    if args.reused_rows is None:
         return None
-    if not hasattr(args, "_reused_rows"):  # read once: --out may be the same file, rewritten as rows come
-        args._reused_rows = json.loads(Path(args.reuse_transforms).read_text())["rows"]
-    return {r["method"]: r for r in args._reused_rows if r["scene"] == scene and str(r["overlap"]) == str(overlap)}
+    return {r["method"]: r for r in args.reused_rows if r["scene"] == scene and str(r["overlap"]) == str(overlap)}
 
 
 def evaluate_row(row_id, a, b, truth: Sim3, cams_a, cams_b, test_cams, test_imgs, extent, methods, run_dir, args,
@@ -558,6 +556,8 @@ def main(argv=None):
             LPIPS_METRIC = LPIPS.from_files(args.lpips_net, args.lpips_lin)
         except InputError as e:
             ap.error(str(e))
+    # read before anything is written: --out may be the same file, rewritten as rows come
+    args.reused_rows = json.loads(Path(args.reuse_transforms).read_text())["rows"] if args.reuse_transforms else None
     methods = args.methods.split(",")
     log_lines = []
 

@@ -44,41 +44,44 @@ def check_output(path, inputs=(), overwrite: bool = False) -> Path:
     return path
 
 
-def _load_sim3_json(path):
+def _sim3_from_json(path, where: str, value, prefix: str = ""):
+    """A Sim3 from a JSON 4x4 "matrix" value (finite numbers, upper 3x3 = s*R), else an InputError."""
     from .geometry.sim3 import Sim3
 
-    from .io.cameras import _load_json, _matrix
+    from .io.cameras import _matrix
+
+    M = _matrix(path, where, value, "matrix", (4, 4))
+    try:
+        return Sim3.from_matrix(M)
+    except (ValueError, TypeError, OverflowError) as e:
+        raise InputError(path, f'{prefix}"matrix" is not a valid similarity transform: {e}') from None
+
+
+def _load_sim3_json(path):
+    from .io.cameras import _load_json
 
     data = _load_json(path)  # InputError for a missing, unreadable, non-UTF-8 or malformed file
     if not isinstance(data, dict) or "matrix" not in data:
         raise InputError(path, 'expected a JSON object with a 4x4 "matrix"')
-    M = _matrix(path, "transform", data["matrix"], "matrix", (4, 4))  # finite JSON numbers only
-    try:
-        return Sim3.from_matrix(M)
-    except (ValueError, TypeError, OverflowError) as e:
-        raise InputError(path, f'"matrix" is not a valid similarity transform: {e}') from None
+    return _sim3_from_json(path, "transform", data["matrix"])
 
 
-def load_registration_transforms(path) -> list:
-    """Each model's Sim3 into the first model's frame from a registration.json (`photoreg register`)."""
-    from .geometry.sim3 import Sim3
-
-    from .io.cameras import _load_json, _matrix
+def load_registration_transforms(path) -> tuple[list, list]:
+    """(file names, Sim3 into the first model's frame), one per model, from a registration.json
+    (`photoreg register`)."""
+    from .io.cameras import _load_json
 
     data = _load_json(path)
     models = data.get("models") if isinstance(data, dict) else None
     if not isinstance(models, list) or not models or not all(isinstance(m, dict) for m in models):
         raise InputError(path, 'expected a registration.json with a "models" list (written by photoreg register)')
-    out = []
+    files, transforms = [], []
     for i, m in enumerate(models):
         if m.get("matrix") is None:
             raise InputError(path, f"model {i} ({m.get('file', '?')}) has no transform: it was not registered")
-        M = _matrix(path, f"model {i}", m["matrix"], "matrix", (4, 4))
-        try:
-            out.append(Sim3.from_matrix(M))
-        except (ValueError, TypeError, OverflowError) as e:
-            raise InputError(path, f"model {i}: \"matrix\" is not a valid similarity transform: {e}") from None
-    return out
+        files.append(m.get("file"))
+        transforms.append(_sim3_from_json(path, f"model {i}", m["matrix"], prefix=f"model {i}: "))
+    return files, transforms
 
 
 def _print(args, text: str, payload=None):

@@ -107,15 +107,11 @@ def cmd_register(args) -> int:
 
 
 def cmd_finetune(args) -> int:
-    import numpy as np
-    import torch
-
     from ..cli import load_registration_transforms
-    from ..eval.metrics import psnr
     from ..geometry.sim3 import Sim3
     from ..io import write_cameras_json
-    from ..rendering import render
     from ..training.data import load_training_data
+    from ..training.trainer import evaluate
     from .finetune import FinetuneConfig, combine_data, finetune
     from .fuse import fuse, fusion_summary
 
@@ -128,8 +124,7 @@ def cmd_finetune(args) -> int:
                                "in the same order)")
     transforms = [Sim3.identity()] * len(args.models)
     if args.registration:
-        transforms = load_registration_transforms(args.registration)
-        files = [m.get("file") for m in json.loads(Path(args.registration).read_text())["models"]]
+        files, transforms = load_registration_transforms(args.registration)
         if len(transforms) != len(args.models):
             raise InputError(args.registration, f"has {len(transforms)} models but {len(args.models)} were given")
         for f, p in zip(files, args.models):
@@ -156,8 +151,7 @@ def cmd_finetune(args) -> int:
 
     def image_psnr(model, Ts):
         data = combine_data(datasets, Ts)
-        with torch.no_grad():
-            return float(np.mean([psnr(render(model, c).rgb, img) for c, img in zip(data.cameras, data.images)]))
+        return evaluate(model, data.cameras, data.images)["psnr"]
 
     before = image_psnr(fuse(models, transforms, mode="visibility", cameras=[d.cameras for d in datasets]),
                         transforms)

@@ -133,8 +133,8 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
              for i, (m, k) in enumerate(zip(models, keep))]
     params = [_params(p) for p in parts]
     placed_cams = [[initial[i].apply_to_camera(c) for c in d.cameras] for i, d in enumerate(datasets)]
-    centre = torch.cat([transform_model(p, initial[i]).means if i in moving else p.means
-                        for i, p in enumerate(parts)]).double().mean(0)
+    centre = torch.cat([initial[i].apply(p.means.double()) if i in moving else p.means.double()
+                        for i, p in enumerate(parts)]).mean(0)
     extent = camera_extent([c for cams in placed_cams for c in cams])
     lr0 = {"means": cfg.lr_means * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
            "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}

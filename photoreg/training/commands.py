@@ -31,7 +31,6 @@ def add_commands(sub) -> None:
     s.set_defaults(func=cmd_train)
 
 
-
 def cmd_train(args) -> int:
     from ..cli import check_output
     from . import TrainConfig, train
@@ -72,4 +71,3 @@ def cmd_train(args) -> int:
         print(f"{len(td)} images, {args.iterations} iterations in {result.seconds:.1f} s; "
               f"training-view PSNR {quality['psnr']:.2f} dB, SSIM {quality['ssim']:.3f}; init: {result.config['init']}")
     return 0
-
