@@ -18,7 +18,7 @@ from photoreg.model import GaussianModel
 from photoreg.rendering import render
 from photoreg.training import DensifyConfig, DensifyStrategy, TrainConfig, TrainingData, train_model
 from photoreg.training.data import Distortion, _undistort
-from photoreg.training.trainer import Adam, evaluate, ssim_loss
+from photoreg.training.trainer import Adam, dssim_loss, evaluate, ssim_loss
 
 from _scenes import corner_scene
 
@@ -36,10 +36,16 @@ def _cameras(n=8, width=W, height=H):
 
 @pytest.fixture(scope="module")
 def scene():
+    from photoreg.training.trainer import render_train
+
     model = corner_scene(seed=3, n_base=500, n_blob=400)
     cams = _cameras()
-    with torch.no_grad():
-        imgs = [render(model, c, backend="numba").rgb.float() for c in cams]
+    # The targets come from the training renderer itself, with autograd on as in training, so the
+    # true model reproduces them bit for bit on any CPU. render() without autograd takes the numba
+    # projection, which matches the torch one only to float32 rounding (~1e-6) on some CPUs (AMD
+    # EPYC, torch 2.13): L1's gradient at a 1e-6 mismatch is full-size, and densification would fire.
+    params = {k: v.detach().clone().requires_grad_(True) for k, v in model.tensors().items()}
+    imgs = [render_train(params, c, 0, torch.zeros(3))[0].detach().clone() for c in cams]
     return model, cams, imgs
 
 
@@ -79,7 +85,7 @@ def test_densification_adds_gaussians_where_the_image_is_not_yet_explained(scene
     bg = torch.zeros(3)
     for cam, img in zip(cams, imgs):
         rgb, p = render_train(params, cam, 0, bg)
-        (0.8 * (rgb - img).abs().mean() + 0.2 * (1 - ssim_loss(rgb, img))).backward()
+        (0.8 * (rgb - img).abs().mean() + 0.2 * dssim_loss(rgb, img)).backward()
         s.accumulate(len(init), p.index, p.means2d.grad, p.radii, cam.width, cam.height)
     opt = Adam(params, {k: 0.0 for k in params})
     grads = s.grad_acc / s.count.clamp_min(1)
@@ -142,6 +148,60 @@ def test_opacity_reset_and_pruning_of_transparent_gaussians():
     assert len(params["means"]) == 3
     e = s.step(5, params, opt)  # refine: sigmoid(-8) = 3e-4 < 0.005 is pruned, the others (0.01) stay
     assert e["pruned"] == 1 and len(params["means"]) == 2
+
+
+def _ssim_textbook_f64(x, y):
+    """Wang et al.'s SSIM map in float64, zero-padded 11x11 Gaussian window (an independent oracle:
+    a direct 2D convolution, not the trainer's separable matrix blur)."""
+    import torch.nn.functional as F
+
+    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
+    g = g / g.sum()
+    k = (g[:, None] * g[None, :]).expand(3, 1, 11, 11)
+    blur = lambda z: F.conv2d(z, k, padding=5, groups=3)  # noqa: E731
+    x, y = x.permute(2, 0, 1)[None].double(), y.permute(2, 0, 1)[None].double()
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+
+
+def test_dssim_loss_is_one_minus_textbook_ssim_and_exactly_flat_where_images_agree():
+    g = torch.Generator().manual_seed(1)
+    a = torch.rand(40, 50, 3, generator=g, dtype=torch.float64)
+    b = (a + 0.1 * torch.randn(40, 50, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    # the same function: in float64 the two forms agree to rounding (values are O(1); 1e-12 is ~1e4 ulp)
+    assert abs(float(dssim_loss(a, b)) - float(1 - _ssim_textbook_f64(a, b).mean())) < 1e-12
+    # a finite-difference check of its gradient (float64, central differences, step 1e-6: error ~1e-9)
+    x = b.clone().requires_grad_(True)
+    dssim_loss(x, a).backward()
+    for idx in [(3, 4, 0), (20, 25, 1), (39, 49, 2)]:
+        e = torch.zeros_like(b)
+        e[idx] = 1e-6
+        fd = (float(dssim_loss(b + e, a)) - float(dssim_loss(b - e, a))) / 2e-6
+        assert abs(fd - float(x.grad[idx])) < 1e-7 + 1e-5 * abs(fd)
+    # identical float32 images: loss and gradient exactly zero (not a rounding floor of ~1e-8)
+    a32 = a.float().requires_grad_(True)
+    loss = dssim_loss(a32, a.float())
+    loss.backward()
+    assert float(loss.detach()) == 0.0 and float(a32.grad.abs().max()) == 0.0
+
+
+def test_no_screen_space_gradient_where_the_model_is_exact(scene):
+    """The premise of densification: where the model reproduces the image the training loss has no
+    gradient on the screen-space means. Bound: 1e-6 of the densification threshold (2e-4)."""
+    from photoreg.training.trainer import render_train
+
+    model, cams, imgs = scene
+    params = {k: v.detach().clone().requires_grad_(True) for k, v in model.tensors().items()}
+    worst = 0.0
+    for cam, img in zip(cams, imgs):
+        rgb, p = render_train(params, cam, 0, torch.zeros(3))
+        assert float((rgb.detach() - img).abs().max()) == 0.0  # the renderer reproduces its target
+        p.means2d.retain_grad()
+        (0.8 * (rgb - img).abs().mean() + 0.2 * dssim_loss(rgb, img)).backward()
+        worst = max(worst, float(p.means2d.grad.norm(dim=-1).max()))
+    assert worst < 1e-6 * DensifyConfig().grad_threshold
 
 
 def test_ssim_loss_matches_the_metric():

@@ -29,7 +29,7 @@ from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
 from ..model import GaussianModel
 from ..training.data import TrainingData, camera_extent
-from ..training.trainer import Adam, render_train, ssim_loss
+from ..training.trainer import Adam, dssim_loss, render_train
 
 __all__ = ["FinetuneConfig", "FinetuneResult", "finetune", "combine_data"]
 
@@ -167,7 +167,7 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
                else placed_cams[i][j])
         rgb, _ = render_train(scene, cam, degree, bg)
         gt = datasets[i].images[j]
-        loss = (1 - cfg.lambda_dssim) * (rgb - gt).abs().mean() + cfg.lambda_dssim * (1 - ssim_loss(rgb, gt))
+        loss = (1 - cfg.lambda_dssim) * (rgb - gt).abs().mean() + cfg.lambda_dssim * dssim_loss(rgb, gt)
         loss.backward()
         f = math.exp(math.log(cfg.decay) * (step - 1) / max(1, cfg.iterations - 1))
         with torch.no_grad():

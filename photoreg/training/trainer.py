@@ -25,7 +25,7 @@ from ..rendering.projection import project
 from .data import TrainingData, camera_extent, look_at_centre
 from .strategy import DensifyConfig, DensifyStrategy
 
-__all__ = ["TrainConfig", "TrainResult", "train_model", "Adam", "ssim_loss", "initial_model"]
+__all__ = ["TrainConfig", "TrainResult", "train_model", "Adam", "ssim_loss", "dssim_loss", "initial_model"]
 
 SH_C0 = 0.28209479177387814
 
@@ -141,16 +141,28 @@ def _blur(z: torch.Tensor) -> torch.Tensor:
     return torch.matmul(gh, torch.matmul(z, gw))
 
 
-def ssim_loss(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Differentiable mean SSIM of (H, W, 3) images (11x11 Gaussian window, zero padding as INRIA)."""
+def dssim_loss(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Differentiable mean of 1 - SSIM of (H, W, 3) images (11x11 Gaussian window, zero padding as INRIA).
+
+    Written in the difference d = img - ref: with A = mx^2 + my^2 + c1, B = sxx + syy + c2,
+        SSIM = (1 - md^2 / A) (1 - vd / B),   md = blur(d), vd = blur(d^2) - md^2 (the variance of d),
+    so 1 - SSIM = md^2/A + vd/B - md^2 vd / (A B) is exactly 0, with an exactly zero gradient, where the
+    images agree. The textbook form cancels float32 rounding of ~1e-7 instead, whose gradient (1e-4 on
+    screen-space means on some CPUs) is above the densification threshold (tests/test_train.py)."""
     x = img.permute(2, 0, 1)
     y = ref.permute(2, 0, 1)
-    b = _blur(torch.cat([x, y, x * x, y * y, x * y]))
-    mx, my, bxx, byy, bxy = b.split(3)
-    sxx, syy, sxy = bxx - mx**2, byy - my**2, bxy - mx * my
+    d = x - y
+    b = _blur(torch.cat([x, y, x * x, y * y, d, d * d]))
+    mx, my, bxx, byy, md, bdd = b.split(3)
     c1, c2 = 0.01**2, 0.03**2
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
-    return s.mean()
+    a = md**2 / (mx**2 + my**2 + c1)
+    v = (bdd - md**2) / (bxx - mx**2 + byy - my**2 + c2)
+    return (a + v - a * v).mean()
+
+
+def ssim_loss(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Differentiable mean SSIM (1 - dssim_loss; train on dssim_loss, which has no rounding floor)."""
+    return 1 - dssim_loss(img, ref)
 
 
 def _knn_scale(points: np.ndarray) -> np.ndarray:
@@ -269,7 +281,7 @@ def train_model(data: TrainingData, config: TrainConfig | None = None, *, init: 
         opt.lrs["means"] = cfg.lr_means * extent * math.exp(decay * min(1.0, (step - 1) / max(1, cfg.iterations - 1)))
         rgb, p = render_train(params, cam, sh_active, bg)
         l1 = (rgb - gt).abs().mean()
-        loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim_loss(rgb, gt))
+        loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * dssim_loss(rgb, gt)
         loss.backward()
         with torch.no_grad():
             if params["sh"].grad is not None:
