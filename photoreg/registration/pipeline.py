@@ -1,6 +1,8 @@
 """register(): the PhotoReg pipeline for two models, stage by stage.
 
-    views -> retrieval (top-k cross-model pairs) -> coarse Sim(3) -> scale cross-check
+    views -> hypotheses: [retrieval (top-k cross-model pairs) -> keypoint coarse Sim(3)],
+                         [3D features of the Gaussians], [principal axes], ...
+          -> verifier (render agreement of A and T(B); best + margin) -> scale cross-check
           -> photometric refinement -> confidence -> (fusion, by the caller or the CLI)
 """
 
@@ -22,7 +24,9 @@ from ..progress import progress_bar
 from .fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
-from .views import auto_cameras, render_views, robust_bounds
+from .hypotheses import Hypothesis
+from .verify import rank_hypotheses, verify
+from .views import choose_viewpoints, crop, render_views, robust_bounds
 
 
 @dataclass
@@ -35,6 +39,9 @@ class RegistrationConfig:
     n_views: int = 24  # viewpoints per model when it came without cameras
     match_width: int = 256  # render width for matching
     scale_stage: str = "check"  # "check": report only; "on": replace the coarse scale; "off"
+    generators: tuple = ("keypoints", "features3d", "axes")  # Sim(3) hypothesis generators (GENERATORS)
+    verify_width: int = 64  # render width of the verifier
+    verify_views: int = 12  # viewpoints per hypothesis (half A's, half B's moved by it)
     refine: bool = True
     refine_widths: tuple = (64, 128, 256)
     refine_iters: int = 10
@@ -129,29 +136,57 @@ def _for_estimation(model: GaussianModel, name: str, config: RegistrationConfig)
 
 
 def _cameras_for(model, cameras, config, name):
+    """(cameras at the matching width, the model as the views show it, viewpoint info)."""
     if cameras:
-        return [c.resized(config.match_width) for c in cameras]
+        return [c.resized(config.match_width) for c in cameras], model, {"given": len(cameras)}
     h = round(config.match_width * 3 / 4)
-    return auto_cameras(model, config.n_views, config.match_width, h, seed=config.seed)
+    cams, info = choose_viewpoints(model, config.n_views, config.match_width, h, seed=config.seed,
+                                   backend=config.backend)
+    return cams, crop(model, info["crop"]), info
+
+
+def _generator(name: str):
+    """A Sim(3) hypothesis generator that needs no views: f(model_a, model_b, seed) -> [Hypothesis]."""
+    if name == "features3d":
+        from .features3d import geometric_hypotheses
+
+        return lambda a, b, seed: geometric_hypotheses(a, b, seed=seed)
+    if name == "axes":
+        from .axes import principal_axes_hypotheses
+
+        return lambda a, b, seed: principal_axes_hypotheses(a, b)
+    raise ValueError(f"unknown hypothesis generator {name!r} (choose from {', '.join(GENERATORS)})")
+
+
+GENERATORS = ("keypoints", "features3d", "axes")
 
 
 def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: RegistrationConfig):
     """(cameras, views) of one model exactly as register() renders them."""
     _, extent, _ = robust_bounds(model)
-    cams = _cameras_for(model, cameras, config, "")
-    return cams, render_views(model, cams, backend=config.backend, near=1e-3 * extent)
+    cams, shown, _ = _cameras_for(model, cameras, config, "")
+    return cams, render_views(shown, cams, backend=config.backend, near=1e-3 * extent)
+
+
+# Evidence -> confidence: each term maps one measurement to [0, 1] (1 = as good as a correct
+# registration shows); chosen on the tuning split of benchmarks/wild.py and the demo (see wild.md).
+CONFIDENCE_TERMS = {
+    # share of the pixels either model renders where A and T(B) show the same surface (verify.py)
+    "agreement": lambda e: (e.get("verify_final", 0.0) - 0.02) / 0.10,
+    # how much better the best answer verifies than the best different one
+    "margin": lambda e: (e.get("verify_margin", 0.0) - 0.01) / 0.05,
+    "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
+    "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
+    # refinement stayed near the verified hypothesis (a wrong start wanders off)
+    "stability": lambda e: min((6.0 - e.get("coarse_refined_deg", 0.0)) / 4.0,
+                               (0.15 - e.get("coarse_refined_scale", 0.0)) / 0.1),
+}
 
 
 def confidence_from(evidence: dict) -> tuple[float, str]:
-    """Combine independent evidence into a confidence in [0, 1] and the weakest reason."""
-    terms = {
-        "inliers": np.clip((evidence.get("n_inliers", 0) - 10) / 30.0, 0, 1),
-        "inlier_ratio": np.clip(evidence.get("inlier_ratio", 0.0) / 0.25, 0, 1),
-        "overlap": np.clip(evidence.get("overlap_fraction", 0.0) / 0.08, 0, 1),
-        "photometric": np.clip((0.85 - evidence.get("residual_ratio", 1.0)) / 0.35, 0, 1),
-        "agreement": np.clip((6.0 - evidence.get("coarse_refined_deg", 0.0)) / 4.0, 0, 1)
-        * np.clip((0.15 - evidence.get("coarse_refined_scale", 0.0)) / 0.1, 0, 1),
-    }
+    """Combine independent evidence into a confidence in [0, 1] and the weakest reason: the geometric
+    mean of the terms, at most 0.25 when any term is 0."""
+    terms = {k: float(np.clip(f(evidence), 0, 1)) for k, f in CONFIDENCE_TERMS.items()}
     weakest = min(terms, key=terms.get)
     conf = float(np.prod([max(v, 1e-6) for v in terms.values()]) ** (1.0 / len(terms)))
     if min(terms.values()) == 0:
@@ -186,47 +221,80 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         cams_a, views_a = precomputed["cams_a"], precomputed["views_a"]
         cams_b, views_b = precomputed["cams_b"], precomputed["views_b"]
     else:
-        cams_a = _cameras_for(model_a, cameras_a, config, "A")
-        cams_b = _cameras_for(model_b, cameras_b, config, "B")
+        cams_a, shown_a, stages["viewpoints_a"] = _cameras_for(model_a, cameras_a, config, "A")
+        cams_b, shown_b, stages["viewpoints_b"] = _cameras_for(model_b, cameras_b, config, "B")
         _log(config, f"rendering {len(cams_a)} + {len(cams_b)} views at {config.match_width} px")
         with progress_bar(len(cams_a) + len(cams_b), "rendering views", config.progress) as bar:
-            views_a = render_views(model_a, cams_a, backend=config.backend, near=near_a, bar=bar)
-            views_b = render_views(model_b, cams_b, backend=config.backend, near=near_b, bar=bar)
+            views_a = render_views(shown_a, cams_a, backend=config.backend, near=near_a, bar=bar)
+            views_b = render_views(shown_b, cams_b, backend=config.backend, near=near_b, bar=bar)
     timings["views"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    _log(config, f"ranking cross-model pairs ({config.retrieval})")
-    if precomputed is not None and precomputed.get("pairs") is not None:
-        pairs = precomputed["pairs"]
-    else:
-        pairs = rank_pairs(views_a, views_b, backend=config.retrieval, top_k=config.top_k,
-                           **config.retrieval_options)
-    timings["retrieval"] = time.perf_counter() - t0
-    pair_list = [{"a": int(p.i), "b": int(p.j), "score": float(p.score),
-                  "camera_a": cams_a[p.i].name, "camera_b": cams_b[p.j].name} for p in pairs]
+    hypotheses: list[Hypothesis] = []
+    pairs, pair_list, coarse = [], [], None
+    if "keypoints" in config.generators:
+        t0 = time.perf_counter()
+        _log(config, f"ranking cross-model pairs ({config.retrieval})")
+        if precomputed is not None and precomputed.get("pairs") is not None:
+            pairs = precomputed["pairs"]
+        else:
+            pairs = rank_pairs(views_a, views_b, backend=config.retrieval, top_k=config.top_k,
+                               **config.retrieval_options)
+        timings["retrieval"] = time.perf_counter() - t0
+        pair_list = [{"a": int(p.i), "b": int(p.j), "score": float(p.score),
+                      "camera_a": cams_a[p.i].name, "camera_b": cams_b[p.j].name} for p in pairs]
+
+        t0 = time.perf_counter()
+        _log(config, f"coarse registration ({config.coarse})")
+        coarse = estimate_coarse(views_a, views_b, pairs, backend=config.coarse, **config.coarse_options)
+        timings["coarse"] = time.perf_counter() - t0
+        stages["coarse"] = {
+            "transform": _sim3_summary(coarse.transform), "n_correspondences": int(coarse.n_correspondences),
+            "n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio),
+            "rmse": float(coarse.rmse), "pairs_used": [list(map(int, p)) for p in coarse.pairs_used],
+        }
+        if coarse.transform is not None:
+            hypotheses.append(Hypothesis(coarse.transform, "keypoints", float(coarse.n_inliers),
+                                         {"n_inliers": int(coarse.n_inliers),
+                                          "inlier_ratio": float(coarse.inlier_ratio)}))
+    evidence = {"n_inliers": int(coarse.n_inliers) if coarse else 0,
+                "inlier_ratio": float(coarse.inlier_ratio) if coarse else 0.0}
+    for name in config.generators:
+        if name == "keypoints":
+            continue
+        t0 = time.perf_counter()
+        _log(config, f"hypotheses from {name}")
+        found = _generator(name)(model_a, model_b, config.seed)
+        hypotheses += found
+        timings[f"hypotheses_{name}"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    _log(config, f"coarse registration ({config.coarse})")
-    coarse = estimate_coarse(views_a, views_b, pairs, backend=config.coarse, **config.coarse_options)
-    timings["coarse"] = time.perf_counter() - t0
-    stages["coarse"] = {
-        "transform": _sim3_summary(coarse.transform), "n_correspondences": int(coarse.n_correspondences),
-        "n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio),
-        "rmse": float(coarse.rmse), "pairs_used": [list(map(int, p)) for p in coarse.pairs_used],
-    }
-    evidence = {"n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio)}
-    if coarse.transform is None:
-        return RegistrationResult(None, False, 0.0, "coarse registration found no consistent matches "
-                                  f"({coarse.n_inliers} inliers): the models may not overlap",
-                                  stages, timings, pairs=pair_list, evidence=evidence)
-    T = coarse.transform
+    _log(config, f"verifying {len(hypotheses)} hypotheses")
+    ranked, margin = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
+                                     width=config.verify_width, n_views=config.verify_views,
+                                     backend=config.backend, near=near_a)
+    timings["verify"] = time.perf_counter() - t0
+    stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
+                             "transform": _sim3_summary(h.transform), "verified": v.to_dict()}
+                            for h, v in ranked]
+    if not ranked:
+        reason = ("no hypothesis: no generator found a consistent transform "
+                  f"({evidence['n_inliers']} keypoint inliers): the models may not overlap")
+        return RegistrationResult(None, False, 0.0, reason, stages, timings, pairs=pair_list, evidence=evidence)
+    best, best_v = ranked[0]
+    stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
+                        "n_hypotheses": len(ranked)}
+    evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin)})
+    T = T_coarse = best.transform
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame
     ref_cams: list[Camera] = []
-    for p in pairs:
-        for cam in (cams_a[p.i], T.apply_to_camera(cams_b[p.j])):
-            if len(ref_cams) < config.refine_views:
-                ref_cams.append(cam)
+    if best.source == "keypoints":
+        for p in pairs:
+            for cam in (cams_a[p.i], T.apply_to_camera(cams_b[p.j])):
+                if len(ref_cams) < config.refine_views:
+                    ref_cams.append(cam)
+    else:  # the verifier's views that show most of the overlap, at the matching width
+        ref_cams = [c.resized(config.match_width) for c in best_v.cameras[:config.refine_views]]
 
     t0 = time.perf_counter()
     scale_info = depth_ratio_rescale(model_a, model_b, T, ref_cams[::2] or ref_cams, backend=config.backend,
@@ -237,7 +305,12 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         T = scale_info.transform
     timings["scale"] = time.perf_counter() - t0
 
-    pivot = torch.as_tensor(coarse.dst_a[coarse.inliers], dtype=torch.float64).mean(0)
+    if best.source == "keypoints":
+        pivot = torch.as_tensor(coarse.dst_a[coarse.inliers], dtype=torch.float64).mean(0)
+    elif best_v.points is not None:
+        pivot = torch.as_tensor(best_v.points, dtype=torch.float64)
+    else:
+        pivot = robust_bounds(model_a)[0]
     t0 = time.perf_counter()
     if config.refine:
         _log(config, f"photometric refinement at {len(ref_cams)} viewpoints, widths {list(config.refine_widths)}")
@@ -273,9 +346,15 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         "overlap_fraction": float(overlap),
         "photometric_residual": float(residual),
         "residual_ratio": float(residual / max(contrast, 1e-6)),
-        "coarse_refined_deg": float(np.degrees(float(rotation_angle(T_final.R @ coarse.transform.R.T)))),
-        "coarse_refined_scale": float(abs(math.log(float(T_final.scale) / float(coarse.transform.scale)))),
+        "coarse_refined_deg": float(np.degrees(float(rotation_angle(T_final.R @ T_coarse.R.T)))),
+        "coarse_refined_scale": float(abs(math.log(float(T_final.scale) / float(T_coarse.scale)))),
     })
+    t0 = time.perf_counter()
+    final_v = verify(model_a, model_b, T_final, cams_a, cams_b, width=config.verify_width,
+                     n_views=config.verify_views, backend=config.backend, near=near_a)
+    timings["verify"] += time.perf_counter() - t0
+    evidence["verify_final"] = float(final_v.score)
+    stages["verify"]["final"] = final_v.to_dict()
     conf, weakest = confidence_from(evidence)
     success = conf >= config.min_confidence
     reason = "ok" if success else f"low confidence {conf:.2f} (weakest evidence: {weakest})"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,39 +44,126 @@ def robust_bounds(model, quantile: float = 0.02):
         return center, float((hi - lo).norm()), vecs
 
 
-def auto_cameras(model, n: int = 24, width: int = 256, height: int = 192, fov_deg: float = 70.0, seed: int = 0):
-    """Viewpoints for a model that came without cameras, chosen from its geometry.
+def _sphere_directions(n: int) -> np.ndarray:
+    """n near-uniform unit directions (a Fibonacci sphere): no axis is special, so the model's
+    up-axis convention (y-down, z-up, anything) cannot matter."""
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = k * math.pi * (3 - math.sqrt(5))
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
-    A model that surrounds an empty middle (a room scanned from inside) is viewed from inside,
-    looking outward; an object is viewed from outside, looking at its centre. Up is the axis of
-    least spread (a floor's normal)."""
-    import math
 
-    import torch
+def _up_for(d: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """An up vector well away from the viewing direction: the model's principal axis (of least spread
+    first, a floor's normal) least aligned with it."""
+    dots = np.abs(axes.T @ d)
+    return axes[:, int(np.argmin(dots + np.array([0.0, 0.05, 0.1])))]
 
+
+def _layout(kind: str, center: np.ndarray, radius: float, axes: np.ndarray, n: int, fov_deg: float,
+            width: int, height: int, seed: int):
     from ..camera import Camera
 
-    center, extent, axes = robust_bounds(model)
-    up = axes[:, 0]
-    a1, a2 = axes[:, 2], axes[:, 1]
-    m = model.means.detach().to(torch.float64)
-    dist = (m - center).norm(dim=1)
-    radius = float(torch.quantile(dist[:200_000], 0.5))
-    hollow = float((dist < 0.35 * radius).double().mean()) < 0.03
     rng = np.random.default_rng(seed)
     cams = []
-    for k in range(n):
-        az = 2 * math.pi * (k + 0.5 * rng.random()) / n
-        el = math.radians([-10.0, 10.0, 25.0][k % 3])
-        d = math.cos(el) * (math.cos(az) * a1 + math.sin(az) * a2) + math.sin(el) * up
-        if hollow:
-            eye = center + 0.15 * radius * d * torch.tensor(rng.random(), dtype=torch.float64)
+    for k, d in enumerate(_sphere_directions(n)):
+        if kind == "inside":  # from near the middle, looking outward (a room scanned from inside)
+            eye = center + 0.15 * radius * d * rng.random()
             target = eye + d
-        else:
-            eye = center - 1.6 * radius * d
-            target = center
-        cams.append(Camera.look_at(eye, target, up, fov_deg=fov_deg, width=width, height=height, name=f"auto_{k:03d}"))
+        else:  # from outside, looking at the centre (an object); distance fits `radius` in the view
+            dist = radius / math.sin(math.radians(fov_deg) / 2) * 1.1
+            eye, target = center - dist * d, center
+        cams.append(Camera.look_at(eye, target, _up_for(d, axes), fov_deg=fov_deg, width=width, height=height,
+                                   name=f"auto_{k:03d}"))
     return cams
+
+
+def view_quality(rgb: np.ndarray, alpha: np.ndarray) -> dict:
+    """What a matcher can use in a render: coverage (opaque pixels), detail (mean gradient of the grey
+    image over them) and their product. A close-up blur, an empty frame or one Gaussian filling the
+    frame all score low."""
+    import cv2
+
+    grey = rgb.astype(np.float32).mean(axis=2)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8
+    mag = np.sqrt(gx * gx + gy * gy)
+    covered = alpha > 0.5
+    coverage = float(covered.mean())
+    detail = float(mag[covered].mean()) if covered.any() else 0.0
+    return {"coverage": coverage, "detail": detail, "score": detail * min(1.0, coverage / 0.3)}
+
+
+def choose_viewpoints(model, n: int = 24, width: int = 256, height: int = 192, fov_deg: float = 70.0, seed: int = 0,
+                      *, probe: int = 8, backend: str = "auto"):
+    """Viewpoints for a model that came without cameras, chosen by what the renders show.
+
+    Candidate layouts: outside-in on a sphere around the bulk of the model (an object), the same
+    around its dense core (an object inside background, sky and floaters), and inside-out from the
+    middle (a room). Outside-in views show the model cropped to 1.2x the layout's sphere (info["crop"]). A few small probe renders of each are scored by view_quality (coverage x detail);
+    the layout with the best median score gives the n cameras. Returns (cameras, info)."""
+    import torch
+
+    from ..rendering import render
+
+    center, extent, axes = robust_bounds(model)
+    m = model.means.detach().to(torch.float64)
+    if len(m) > 200_000:
+        m = m[torch.randperm(len(m), generator=torch.Generator().manual_seed(0))[:200_000]]
+    dist = (m - center).norm(dim=1)
+    c = center.numpy()
+    ax = axes.numpy()
+    r50, r80 = (float(torch.quantile(dist, q)) for q in (0.5, 0.8))
+    core = m[dist <= r50]
+    core_c = core.median(0).values.numpy() if len(core) > 10 else c
+    core_r = float(torch.quantile((core - torch.as_tensor(core_c)).norm(dim=1), 0.8)) if len(core) > 10 else r50
+    layouts = {
+        "outside": ("outside", c, r80),
+        "outside_core": ("outside", core_c, max(core_r, 1e-9)),
+        "inside": ("inside", c, r50),
+    }
+    pw, ph = 64, max(1, round(64 * height / width))
+    crops = {name: ([float(v) for v in cc], 1.2 * float(rr)) if kind == "outside" else None
+             for name, (kind, cc, rr) in layouts.items()}
+    info = {"layouts": {}}
+    near = 1e-3 * extent
+    best, best_score = None, -1.0
+    with torch.no_grad():
+        for name, (kind, cc, rr) in layouts.items():
+            cams = _layout(kind, cc, rr, ax, probe, fov_deg, pw, ph, seed)
+            shown = crop(model, crops[name])
+            scores = []
+            for cam in cams:
+                out = render(shown, cam, backend=backend, near=near)
+                q = view_quality(out.rgb.clamp(0, 1).numpy(), out.alpha.numpy())
+                scores.append(q["score"])
+            med = float(np.median(scores))
+            info["layouts"][name] = med
+            if med > best_score * 1.05:  # a clearly better layout; ties keep the earlier (outside)
+                best, best_score = name, med
+    kind, cc, rr = layouts[best]
+    info["chosen"] = best
+    info["crop"] = crops[best]
+    return _layout(kind, cc, rr, ax, n, fov_deg, width, height, seed), info
+
+
+def crop(model, sphere):
+    """The Gaussians inside `sphere` = (centre, radius), or the model when sphere is None: views from
+    outside show the region of interest, not background or floaters between it and the camera."""
+    if sphere is None:
+        return model
+    import torch
+
+    c, r = sphere
+    inside = (model.means.detach().double() - torch.as_tensor(c, dtype=torch.float64)).norm(dim=1) <= r
+    return model.subset(inside) if int(inside.sum()) >= 16 else model
+
+
+def auto_cameras(model, n: int = 24, width: int = 256, height: int = 192, fov_deg: float = 70.0, seed: int = 0,
+                 backend: str = "auto"):
+    """Viewpoints for a model that came without cameras (see choose_viewpoints; no crop)."""
+    return choose_viewpoints(model, n, width, height, fov_deg, seed, backend=backend)[0]
 
 
 def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01, bar=None) -> list[View]:

@@ -1,0 +1,352 @@
+"""Registration on real trained models it was not tuned on: success, accuracy, false successes, calibration.
+
+    python benchmarks/wild.py                          # everything below, resumable (finished cases are kept)
+    python benchmarks/wild.py --kinds wild --seeds 3   # a part of it
+    python benchmarks/wild.py --report-only            # rewrite wild.md from wild.json
+
+Pairs (photoreg/eval/pairs.py): two parts of one model cut by a random plane, sharing `overlap` of each
+part's Gaussians (0.15 / 0.3 / 0.5), each part perturbed independently (30 % of its Gaussians dropped,
+position noise 0.4 % of the extent, log-scale noise 0.1, opacity-logit noise 0.2, SH-DC noise 0.03: no
+Gaussian is an exact copy of the other part's), the second moved by a random Sim(3) (scale log-uniform in
+0.2-5, uniform rotation, translation ~ extent). Sources:
+  wild     the two real Brush-trained objects in ../shared/data/wild (no cameras)
+  demo     the procedural room: its two camera trajectories' partial models (overlap = IoU of the
+           visible sets, make_trajectories), with and without cameras
+  trained  models trained here with `photoreg train` on photo subsets of ../shared/data captures
+           (benchmarks/paper_table.py's splits and cache): A and B trained independently, on photo
+           sets sharing images in the overlap ("shared") and on disjoint ones ("disjoint"), with and
+           without cameras
+Negatives: parts of two different models; two disjoint parts of one model (a gap of 20 % between the
+cuts); a part against its own mirror image (moved by a random Sim(3)).
+
+Tuning and hold-out: parameters (confidence terms, verifier tolerances, viewpoint scores) were chosen on
+the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout". Both are reported.
+A registration counts as a success when photoreg reports success and it is within 2 deg / 2 % / 2 % of
+the truth (a reported success outside that is a *wrong success*); on a negative any reported success
+is a false success.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import photoreg  # noqa: E402,F401
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from photoreg.eval.pairs import errors, make_pair, mirrored, perturb, Perturbation, random_sim3, robust_extent  # noqa: E402
+from photoreg.geometry.sim3 import Sim3  # noqa: E402
+from photoreg.geometry.transform import transform_model  # noqa: E402
+from photoreg.io import load_model  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+DATA = HERE.parent.parent / "shared" / "data"
+WILD = {"leica": "wild/leica_sofort_top8192/leica-sofort-top8192.ply",
+        "yashica": "wild/yashica_t4_top8192/yashica-t4-top8192.ply"}
+OK = (2.0, 2.0, 2.0)  # deg, %, %: a success
+TIGHT = (0.5, 0.5, 0.5)  # the calibration's "correct"
+
+
+def split_of(source: str, seed: int) -> str:
+    if source == "leica" and seed < 5:
+        return "tune"
+    if source == "demo" and seed < 3:
+        return "tune"
+    return "holdout"
+
+
+# ------------------------------------------------------------------------------------------------
+# cases
+# ------------------------------------------------------------------------------------------------
+def cameras_for_part(cams, means_part, means_other):
+    """The cameras that see more of this part than of the other (by frustum-visible Gaussians)."""
+    from photoreg.rendering.projection import frustum_cull
+
+    out = []
+    for c in cams:
+        na = int(frustum_cull(means_part, c, 1e-3).numel())
+        nb = int(frustum_cull(means_other, c, 1e-3).numel())
+        if na >= nb and na > 0:
+            out.append(c)
+    return out
+
+
+def wild_case(source, overlap, seed):
+    m = load_model(DATA / WILD[source])
+    p = make_pair(m, overlap, seed)
+    return p.a, p.b, None, None, p.truth
+
+
+def demo_case(overlap, seed, cameras: bool):
+    from photoreg.demo.run import make_demo_pair
+
+    d = make_demo_pair(overlap, seed, n_gaussians=40_000)
+    return d["model_a"], d["model_b"], d["cams_a"] if cameras else None, d["cams_b"] if cameras else None, d["truth"]
+
+
+def trained_models(scene: str, kind: str, overlap_level: str):
+    """A and B trained independently on photo subsets (paper_table's splits and cache)."""
+    sys.path.insert(0, str(HERE))
+    import paper_table as pt
+
+    params = pt.REAL[scene]
+    data = pt.scene_data(scene, params["width"])
+    splits = pt.make_splits(data.cameras)
+    ia, ib = splits["A"], splits[f"B_{overlap_level}"]
+    if kind == "disjoint":
+        ib = [i for i in ib if i not in set(ia)]
+    a, _ = pt.trained_model(scene, "A", ia, params, log=lambda *x: print(*x, file=sys.stderr))
+    b, _ = pt.trained_model(scene, f"B_{overlap_level}_{kind}" if kind == "disjoint" else f"B_{overlap_level}",
+                            ib, params, log=lambda *x: print(*x, file=sys.stderr))
+    cams = data.cameras
+    return a, b, [cams[i] for i in ia], [cams[i] for i in ib]
+
+
+def trained_case(scene, kind, level, seed, cameras: bool):
+    a, b, ca, cb = trained_models(scene, kind, level)
+    rng = np.random.default_rng(seed)
+    G = random_sim3(rng, robust_extent(a.means))  # A's frame -> B's own frame
+    b_moved = transform_model(b, G)
+    cb_moved = [G.apply_to_camera(c) for c in cb]
+    return a, b_moved, ca if cameras else None, cb_moved if cameras else None, G.inverse()
+
+
+def negative_case(kind, source, seed):
+    rng = np.random.default_rng(1000 + seed)
+    if kind == "different":
+        other = "yashica" if source == "leica" else "leica"
+        a = make_pair(load_model(DATA / WILD[source]), 0.5, seed).a
+        b = make_pair(load_model(DATA / WILD[other]), 0.5, seed + 1).b
+        return a, b
+    m = load_model(DATA / WILD[source]) if source in WILD else None
+    if kind == "disjoint":
+        d = rng.normal(size=3)
+        proj = m.means.double().numpy() @ (d / np.linalg.norm(d))
+        q4, q6 = np.quantile(proj, [0.4, 0.6])
+        ext = robust_extent(m.means)
+        a = perturb(m.subset(torch.as_tensor(np.flatnonzero(proj <= q4))), rng, ext, Perturbation())
+        b = perturb(m.subset(torch.as_tensor(np.flatnonzero(proj >= q6))), rng, ext, Perturbation())
+        return a, transform_model(b, random_sim3(rng, ext))
+    if kind == "mirror":
+        p = make_pair(m, 0.5, seed)
+        return p.a, transform_model(mirrored(p.a), random_sim3(rng, robust_extent(m.means)))
+    raise ValueError(kind)
+
+
+def build_cases(args) -> list[dict]:
+    cases = []
+    seeds = range(args.seeds)
+    overlaps = [float(x) for x in args.overlaps.split(",")]
+    kinds = args.kinds.split(",")
+    if "wild" in kinds:
+        for source in WILD:
+            for ov in overlaps:
+                for seed in seeds:
+                    cases.append(dict(kind="wild", source=source, overlap=ov, seed=seed, cameras=False))
+    if "demo" in kinds:
+        for ov in overlaps:
+            for seed in range(min(args.seeds, 3) + args.demo_holdout):
+                for cams in (True, False):
+                    cases.append(dict(kind="demo", source="demo", overlap=ov, seed=seed, cameras=cams))
+    if "trained" in kinds:
+        for scene in args.trained_scenes.split(","):
+            for kind in ("shared", "disjoint"):
+                for level in ("moderate", "low"):
+                    for cams in (True, False):
+                        cases.append(dict(kind="trained", source=scene, overlap=level, pairing=kind, seed=0,
+                                          cameras=cams))
+    if "negative" in kinds:
+        for source in WILD:
+            for neg in ("different", "disjoint", "mirror"):
+                for seed in range(max(1, args.seeds // 2)):
+                    cases.append(dict(kind="negative", source=source, negative=neg, seed=seed, cameras=False))
+    for c in cases:
+        c["split"] = split_of(c["source"], c["seed"])
+        c["id"] = "/".join(str(c[k]) for k in ("kind", "source", "overlap", "pairing", "negative", "seed", "cameras")
+                           if k in c)
+    return cases
+
+
+def run_case(case: dict, config) -> dict:
+    from photoreg.registration.pipeline import register
+
+    if case["kind"] == "wild":
+        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
+    elif case["kind"] == "demo":
+        a, b, ca, cb, truth = demo_case(case["overlap"], case["seed"], case["cameras"])
+    elif case["kind"] == "trained":
+        a, b, ca, cb, truth = trained_case(case["source"], case["pairing"], case["overlap"], case["seed"],
+                                           case["cameras"])
+    else:
+        (a, b), ca, cb, truth = negative_case(case["negative"], case["source"], case["seed"]), None, None, None
+    t0 = time.perf_counter()
+    r = register(a, b, ca, cb, config=config)
+    seconds = time.perf_counter() - t0
+    out = {**case, "reported_success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
+           "seconds": seconds, "evidence": r.evidence, "timings": r.timings,
+           "n_gaussians": [len(a), len(b)]}
+    hyps = r.stages.get("hypotheses", [])
+    out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"]}
+                         for h in hyps]
+    if truth is not None:
+        ext = robust_extent(a.means)
+        out["errors"] = errors(r.transform, truth, b.means, ext)
+        out["hypothesis_errors"] = [errors(Sim3.from_matrix(h["transform"]["matrix"]), truth, b.means, ext)
+                                    for h in hyps]
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# report
+# ------------------------------------------------------------------------------------------------
+def _within(e, lim):
+    return e is not None and e["rot_deg"] <= lim[0] and e["trans_pct"] <= lim[1] and e["scale_pct"] <= lim[2]
+
+
+def _pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else math.nan
+
+
+def summarise(rows):
+    groups = {}
+    for r in rows:
+        if r["kind"] == "negative":
+            continue
+        key = (r["split"], r["kind"] + ("/" + r["pairing"] if "pairing" in r else ""), str(r["overlap"]),
+               "cameras" if r["cameras"] else "no cameras")
+        groups.setdefault(key, []).append(r)
+    lines = ["| split | kind | overlap | cameras | n | success | wrong success | median rot deg | p90 rot deg | "
+             "p90 trans % | p90 scale % | within 0.3 deg/0.5 %/0.5 % | median time s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted(groups):
+        g = groups[key]
+        ok = [r for r in g if r["reported_success"] and _within(r["errors"], OK)]
+        wrong = [r for r in g if r["reported_success"] and not _within(r["errors"], OK)]
+        rot = [r["errors"]["rot_deg"] for r in ok]
+        tr = [r["errors"]["trans_pct"] for r in ok]
+        sc = [r["errors"]["scale_pct"] for r in ok]
+        tight = [r for r in ok if _within(r["errors"], (0.3, 0.5, 0.5))]
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(g)} | {len(ok)}/{len(g)} | {len(wrong)} | "
+                     f"{_pct(rot, 50):.3f} | {_pct(rot, 90):.3f} | {_pct(tr, 90):.3f} | {_pct(sc, 90):.3f} | "
+                     f"{len(tight)}/{len(g)} | {_pct([r['seconds'] for r in g], 50):.1f} |")
+    return lines
+
+
+def negatives(rows):
+    lines = ["| split | source | negative | n | false successes | max confidence |", "|---|---|---|---|---|---|"]
+    groups = {}
+    for r in rows:
+        if r["kind"] == "negative":
+            groups.setdefault((r["split"], r["source"], r["negative"]), []).append(r)
+    for key in sorted(groups):
+        g = groups[key]
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(g)} | {sum(r['reported_success'] for r in g)} | "
+                     f"{max(r['confidence'] for r in g):.3f} |")
+    return lines
+
+
+def calibration(rows):
+    bins = [0.0, 0.25, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01]
+    lines = ["| confidence | n | within 0.5 deg / 0.5 % / 0.5 % | within 2 deg / 2 % / 2 % | negatives |",
+             "|---|---|---|---|---|"]
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        g = [r for r in rows if lo <= r["confidence"] < hi]
+        pos = [r for r in g if r["kind"] != "negative"]
+        tight = sum(_within(r["errors"], TIGHT) for r in pos)
+        loose = sum(_within(r["errors"], OK) for r in pos)
+        frac = (lambda k: f"{k}/{len(pos)} ({100 * k / len(pos):.0f} %)" if pos else "-")
+        lines.append(f"| [{lo:.2f}, {min(hi, 1):.2f}) | {len(g)} | {frac(tight)} | {frac(loose)} | "
+                     f"{len(g) - len(pos)} |")
+    return lines
+
+
+def generators(rows):
+    """Which generator's hypothesis won, and how often each generator had a hypothesis within 2 deg / 2 %."""
+    lines = ["| kind | n | best from keypoints | best from features3d | best from axes | keypoints had a good one | "
+             "features3d had a good one | axes had a good one |", "|---|---|---|---|---|---|---|---|"]
+    groups = {}
+    for r in rows:
+        if r["kind"] != "negative":
+            groups.setdefault(r["kind"] + ("" if not r["cameras"] else " (cameras)"), []).append(r)
+    for key in sorted(groups):
+        g = groups[key]
+        best = {s: sum(1 for r in g if r["evidence"].get("hypothesis") == s) for s in ("keypoints", "features3d", "axes")}
+        good = {s: sum(1 for r in g if any(h["source"] == s and _within(e, OK)
+                                           for h, e in zip(r["hypotheses"], r.get("hypothesis_errors", []))))
+                for s in ("keypoints", "features3d", "axes")}
+        lines.append(f"| {key} | {len(g)} | " + " | ".join(str(best[s]) for s in best) + " | "
+                     + " | ".join(str(good[s]) for s in good) + " |")
+    return lines
+
+
+def markdown(rows, machine) -> str:
+    out = ["# Registration on real trained models (benchmarks/wild.py)", "",
+           f"Machine: {machine}. Cases: {len(rows)}. Success: reported success and within 2 deg / 2 % / 2 % of "
+           "the truth; errors over the successes. See the script's docstring for how pairs are made, and which "
+           "cases were used to choose parameters (split 'tune'); 'holdout' was not looked at while choosing.", "",
+           "## Positive pairs", ""] + summarise(rows) + ["", "## Negative pairs", ""] + negatives(rows) + \
+          ["", "## Confidence calibration (every case)", ""] + calibration(rows) + \
+          ["", "## Which generator found it", ""] + generators(rows) + [""]
+    return "\n".join(out)
+
+
+def machine_line() -> str:
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}"
+
+
+def main(argv=None):
+    from photoreg.registration.pipeline import RegistrationConfig
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--kinds", default="wild,demo,negative,trained")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per source and overlap (tune: leica 0-4)")
+    ap.add_argument("--demo-holdout", type=int, default=2, help="demo seeds after the 3 tuning ones")
+    ap.add_argument("--overlaps", default="0.15,0.3,0.5")
+    ap.add_argument("--trained-scenes", default="snowmiku_plush,fox")
+    ap.add_argument("--split", choices=("all", "tune", "holdout"), default="all")
+    ap.add_argument("--out", default=str(HERE / "results" / "wild"))
+    ap.add_argument("--fresh", action="store_true", help="rerun finished cases")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    path = out.with_suffix(".json")
+    done = {} if args.fresh or not path.is_file() else {r["id"]: r for r in json.loads(path.read_text())["rows"]}
+    machine = machine_line()
+    if not args.report_only:
+        cases = [c for c in build_cases(args) if args.split in ("all", c["split"])]
+        for i, case in enumerate(cases):
+            if case["id"] in done:
+                continue
+            print(f"[wild] {i + 1}/{len(cases)} {case['id']}", file=sys.stderr, flush=True)
+            try:
+                row = run_case(case, RegistrationConfig())
+            except Exception as e:  # a crash is a result too: it is reported, not hidden
+                row = {**case, "reported_success": False, "confidence": 0.0, "reason": f"crash: {e!r}",
+                       "seconds": math.nan, "evidence": {}, "hypotheses": [], "errors": None}
+            done[case["id"]] = row
+            e = row.get("errors") or {}
+            print(f"[wild]   success={row['reported_success']} conf={row['confidence']:.2f} "
+                  f"rot={e.get('rot_deg', math.nan):.3f} scale%={e.get('scale_pct', math.nan):.3f} "
+                  f"{row['seconds']:.0f}s {row['reason']}", file=sys.stderr, flush=True)
+            tmp = path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps({"machine": machine, "rows": list(done.values())}, indent=1, default=float))
+            os.replace(tmp, path)
+    rows = list(done.values())
+    md = markdown(rows, machine)
+    out.with_suffix(".md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

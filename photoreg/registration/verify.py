@@ -1,0 +1,140 @@
+"""One verifier for competing Sim(3) hypotheses: do A and T(B) show the same surfaces?
+
+Every hypothesis, whichever generator made it (render keypoints, 3D features, principal axes, given
+point pairs), is scored the same way: A and T(B) are rendered at shared viewpoints (A's cameras and
+B's cameras moved by T, small images), and on the pixels either model renders we count those where
+both render the same surface: depth within a few percent and the same colour. A wrong transform puts
+B's surfaces in front of or behind A's, or paints other colours, and scores near zero whatever its
+generator thought of it. The best hypothesis goes to the photometric refinement; its margin over
+the best *different* runner-up is evidence for the confidence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..geometry.rotation import rotation_angle
+from ..geometry.sim3 import Sim3
+from ..model import GaussianModel
+
+DEPTH_TOL = 0.03  # relative depth difference at which a pixel's agreement falls to 1/e
+COLOUR_TOL = 0.12  # mean absolute RGB difference at which it falls to 1/e
+
+
+@dataclass
+class Verified:
+    """A hypothesis' agreement. score: sum over views of agreeing pixels / pixels either model
+    renders, averaged over views; covisible: pixels both render / pixels either renders;
+    points: A-frame centroid of the agreeing pixels (a pivot for refinement); cameras: the views
+    (A's frame) ordered by how much of the overlap they show."""
+
+    score: float
+    covisible: float
+    depth_agreement: float
+    colour_agreement: float
+    points: np.ndarray | None = None
+    cameras: list = field(default_factory=list)
+    per_view: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"score": self.score, "covisible": self.covisible, "depth_agreement": self.depth_agreement,
+                "colour_agreement": self.colour_agreement}
+
+
+def _spread(cams: list[Camera], k: int) -> list[Camera]:
+    if len(cams) <= k:
+        return list(cams)
+    idx = np.unique(np.linspace(0, len(cams) - 1, k).round().astype(int))
+    return [cams[i] for i in idx]
+
+
+def _subsample(model: GaussianModel, max_n: int) -> GaussianModel:
+    if len(model) <= max_n:
+        return model
+    with torch.no_grad():
+        ls = model.log_scales.detach().double()
+        vis = torch.nn.functional.logsigmoid(model.opacity_logits.detach().double()) + ls.sum(1) - ls.min(1).values
+        keep = torch.topk(vis, max_n, sorted=False).indices.sort().values
+    return model.subset(keep)
+
+
+def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list[Camera], cams_b: list[Camera],
+           *, width: int = 64, n_views: int = 12, backend: str = "auto", near: float = 1e-3,
+           max_gaussians: int = 200_000) -> Verified:
+    """Agreement of A and T(B) at up to n_views viewpoints (half A's cameras, half B's moved by T)."""
+    from ..rendering import render
+
+    a = _subsample(model_a, max_gaussians)
+    b = T.apply_to_model(_subsample(model_b, max_gaussians))
+    half = max(1, n_views // 2)
+    cams = [c.resized(width) for c in _spread(cams_a, half)]
+    cams += [T.apply_to_camera(c).resized(width) for c in _spread(cams_b, half)]
+    per_view, pts = [], []
+    tot_agree = tot_cov = tot_d = tot_c = 0.0
+    with torch.no_grad():
+        for cam in cams:
+            ra = render(a, cam, backend=backend, near=near)
+            rb = render(b, cam, backend=backend, near=near)
+            va, vb = ra.alpha.numpy() > 0.5, rb.alpha.numpy() > 0.5
+            either = va | vb
+            both = va & vb
+            n_either = max(int(either.sum()), 1)
+            da, db = ra.depth.numpy().astype(np.float64), rb.depth.numpy().astype(np.float64)
+            rel = np.abs(da - db) / np.maximum(np.minimum(da, db), 1e-12)
+            dcol = np.abs(ra.rgb.clamp(0, 1).numpy() - rb.rgb.clamp(0, 1).numpy()).mean(axis=2)
+            wd = np.exp(-((rel / DEPTH_TOL) ** 2)) * both
+            wc = np.exp(-((dcol / COLOUR_TOL) ** 2)) * both
+            agree = wd * wc
+            s = float(agree.sum()) / n_either
+            per_view.append({"camera": cam.name, "score": s, "covisible": float(both.sum()) / n_either})
+            tot_agree += s
+            tot_cov += float(both.sum()) / n_either
+            nb = max(float(both.sum()), 1.0)
+            tot_d += float(wd.sum()) / nb
+            tot_c += float(wc.sum()) / nb
+            if agree.sum() > 0:
+                vv, uu = np.nonzero(agree > 0.5)
+                if len(uu):
+                    uv = torch.as_tensor(np.stack([uu + 0.5, vv + 0.5], 1), dtype=torch.float64)
+                    pts.append(cam.unproject(uv, torch.as_tensor(da[vv, uu])).numpy())
+    n = max(len(cams), 1)
+    order = np.argsort([-v["score"] for v in per_view], kind="stable")
+    centroid = np.concatenate(pts).mean(0) if pts else None
+    return Verified(tot_agree / n, tot_cov / n, tot_d / n, tot_c / n, centroid,
+                    [cams[i] for i in order], [per_view[i] for i in order])
+
+
+def same_transform(T1: Sim3, T2: Sim3, points: torch.Tensor, extent: float, *, deg: float = 2.0,
+                   frac: float = 0.02) -> bool:
+    """Whether two hypotheses are the same answer: rotation within `deg` and B's points placed within
+    `frac` of A's extent (RMS) of each other."""
+    if math.degrees(float(rotation_angle(T1.R @ T2.R.T))) > deg:
+        return False
+    p = points.detach().double()
+    if len(p) > 5000:
+        p = p[torch.randperm(len(p), generator=torch.Generator().manual_seed(0))[:5000]]
+    d = (T1.apply(p) - T2.apply(p)).norm(dim=1)
+    return float(d.pow(2).mean().sqrt()) <= frac * extent
+
+
+def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, **kw):
+    """Verify every hypothesis (duplicates, the same answer from several generators, verified once);
+    returns [(hypothesis, Verified)] best first, and the margin: best score minus the best score of a
+    hypothesis that is a different answer (0 when there is only one answer)."""
+    verified = []
+    for h in hypotheses:
+        dup = next((v for g, v in verified if same_transform(g.transform, h.transform, model_b.means, extent_a,
+                                                             deg=0.5, frac=0.005)), None)
+        verified.append((h, dup if dup is not None else verify(model_a, model_b, h.transform, cams_a, cams_b, **kw)))
+    verified.sort(key=lambda hv: -hv[1].score)
+    if not verified:
+        return [], 0.0
+    best_h, best_v = verified[0]
+    runner = next((v.score for h, v in verified[1:]
+                   if not same_transform(best_h.transform, h.transform, model_b.means, extent_a)), 0.0)
+    return verified, best_v.score - runner
