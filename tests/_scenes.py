@@ -36,3 +36,21 @@ def corner_scene(seed=0, L=1.5, h=1.0, n_base=1200, n_blob=800):
     q[:, 0] = 1
     return GaussianModel(torch.tensor(p, dtype=torch.float32), q, torch.tensor(ls, dtype=torch.float32),
                          torch.full((n,), 4.0), torch.tensor((c - 0.5) / C0, dtype=torch.float32)[:, None, :])
+
+
+def shell_object(seed=0, n=6000, radius=1.0, center=(0.0, 0.0, 0.0)):
+    """A textured sphere shell of small isotropic Gaussians: what a trained object is (a surface with
+    nothing inside), with colour blobs so that renders have detail."""
+    g = np.random.default_rng(seed)
+    d = g.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = np.asarray(center) + radius * d
+    blobs = g.normal(size=(40, 3))
+    blobs /= np.linalg.norm(blobs, axis=1, keepdims=True)
+    colours = g.uniform(0.05, 0.95, (40, 3))
+    c = colours[np.argmax(d @ blobs.T, axis=1)] + g.normal(0, 0.03, (n, 3))
+    s = np.full((n, 3), np.log(0.035 * radius))
+    q = torch.zeros(n, 4)
+    q[:, 0] = 1
+    return GaussianModel(torch.tensor(p, dtype=torch.float32), q, torch.tensor(s, dtype=torch.float32),
+                         torch.full((n,), 4.0), torch.tensor((np.clip(c, 0, 1) - 0.5) / C0, dtype=torch.float32)[:, None, :])

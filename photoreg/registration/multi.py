@@ -44,6 +44,9 @@ class MultiConfig:
     min_view_matches: float = 16.0  # sift: verified matches of a model pair's best view pair to register it
     min_similarity: float = 0.6  # dinov2: cosine similarity of the best view pair to register it
     max_pairs_per_model: int | None = None  # register at most this many best-scoring pairs per model
+    # with at most this many models every pair is registered, promising or not: retrieval finds nothing
+    # where render keypoints fail (no cameras, low texture), and the other generators need no views
+    try_all_pairs_up_to: int = 3
     optimize: bool = True  # global pose-graph optimisation (else the spanning tree's poses)
     sigmas: tuple = (1e-3, 2e-3, 1e-3)  # expected edge error: translation (of extent), rotation (rad), log-scale
     huber: float = 5.0  # Huber threshold on the whitened edge residual
@@ -128,9 +131,10 @@ def _log(config, msg):
         print(f"[photoreg] {msg}", file=sys.stderr, flush=True)
 
 
-def _promising(candidates: list[dict], retrieval: str, mc: MultiConfig) -> list[dict]:
+def _promising(candidates: list[dict], retrieval: str, mc: MultiConfig, n_models: int = 0) -> list[dict]:
     thr = mc.min_view_matches if retrieval == "sift" else mc.min_similarity
-    chosen = [c for c in candidates if c["score"] >= thr]
+    every = n_models <= mc.try_all_pairs_up_to
+    chosen = [c for c in candidates if every or c["score"] >= thr]
     chosen.sort(key=lambda c: (-c["score"], c["i"], c["j"]))
     if mc.max_pairs_per_model is not None:
         count: dict[int, int] = {}
@@ -151,8 +155,10 @@ def edge_weight(edge: dict) -> float:
     keypoint inliers) give measurably less accurate transforms on the demo, so they should neither be
     chosen for the tree over a better edge nor pull the optimum as hard. The exponent was chosen on
     the demo benchmark runs (benchmarks/results/multi.md compares confidence only, ^2, ^4, ^8)."""
+    support = (edge["coarse_inliers"] / 150.0 if edge.get("hypothesis", "keypoints") == "keypoints"
+               else edge.get("verify_final", 0.0) / 0.3)  # another generator's: its render agreement
     return float(edge["confidence"] * min(1.0, max(edge["overlap_fraction"], 0.0)) ** WEIGHT_EXPONENT
-                 * min(1.0, edge["coarse_inliers"] / 150.0))
+                 * min(1.0, support))
 
 
 WEIGHT_EXPONENT = 4
@@ -227,6 +233,7 @@ def _edge_summary(i, j, r: RegistrationResult) -> dict:
             "transform": r.transform.to_dict()["matrix"] if r.transform is not None else None,
             "overlap_fraction": float(r.overlap_fraction), "photometric_residual": float(r.photometric_residual),
             "coarse_inliers": int(r.stages.get("coarse", {}).get("n_inliers", 0)),
+            "hypothesis": r.evidence.get("hypothesis", "keypoints"), "verify_final": float(r.evidence.get("verify_final", 0.0)),
             "time_s": float(r.timings.get("total", math.nan))}
 
 
@@ -273,7 +280,7 @@ def register_many(models: list[GaussianModel], cameras: list | None = None, conf
                                "top_scores": [float(p.score) for p in pairs], "registered": False})
     timings["discovery"] = time.perf_counter() - t0
 
-    chosen = _promising(candidates, config.retrieval, mc)
+    chosen = _promising(candidates, config.retrieval, mc, n)
     _log(config, "promising pairs: " + (", ".join(f"{c['i']}-{c['j']} ({c['score']:.0f})" for c in chosen) or "none"))
     t0 = time.perf_counter()
     edges, pose_edges, pair_results = [], [], {}

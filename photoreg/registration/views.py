@@ -100,9 +100,11 @@ def choose_viewpoints(model, n: int = 24, width: int = 256, height: int = 192, f
     """Viewpoints for a model that came without cameras, chosen by what the renders show.
 
     Candidate layouts: outside-in on a sphere around the bulk of the model (an object), the same
-    around its dense core (an object inside background, sky and floaters), and inside-out from the
-    middle (a room). Outside-in views show the model cropped to 1.2x the layout's sphere (info["crop"]). A few small probe renders of each are scored by view_quality (coverage x detail);
-    the layout with the best median score gives the n cameras. Returns (cameras, info)."""
+    around its dense core at two radii (an object inside background, sky and floaters), and
+    inside-out from the middle (a room). Outside-in views show the model cropped to 1.2x the
+    layout's sphere (info["crop"]). A few small probe renders of each are scored by view_quality
+    (coverage x detail); the layout with the best median score gives the n cameras. Returns
+    (cameras, info)."""
     import torch
 
     from ..rendering import render
@@ -111,17 +113,17 @@ def choose_viewpoints(model, n: int = 24, width: int = 256, height: int = 192, f
     m = model.means.detach().to(torch.float64)
     if len(m) > 200_000:
         m = m[torch.randperm(len(m), generator=torch.Generator().manual_seed(0))[:200_000]]
-    dist = (m - center).norm(dim=1)
     c = center.numpy()
     ax = axes.numpy()
-    r50, r80 = (float(torch.quantile(dist, q)) for q in (0.5, 0.8))
-    core = m[dist <= r50]
-    core_c = core.median(0).values.numpy() if len(core) > 10 else c
-    core_r = float(torch.quantile((core - torch.as_tensor(core_c)).norm(dim=1), 0.8)) if len(core) > 10 else r50
+    med = m.median(0).values  # pulled towards where the Gaussians are dense
+    dist = (m - med).norm(dim=1)
+    r80 = float(torch.quantile((m - center).norm(dim=1), 0.8))
+    r50, r25 = (float(torch.quantile(dist, q)) for q in (0.5, 0.25))
     layouts = {
-        "outside": ("outside", c, r80),
-        "outside_core": ("outside", core_c, max(core_r, 1e-9)),
-        "inside": ("inside", c, r50),
+        "outside": ("outside", c, r80),  # the bulk: an object
+        "outside_core": ("outside", med.numpy(), max(r50, 1e-9)),  # an object inside background
+        "outside_inner": ("outside", med.numpy(), max(r25, 1e-9)),  # ... that background outnumbers
+        "inside": ("inside", c, float(torch.quantile((m - center).norm(dim=1), 0.5))),  # a room
     }
     pw, ph = 64, max(1, round(64 * height / width))
     crops = {name: ([float(v) for v in cc], 1.2 * float(rr)) if kind == "outside" else None

@@ -1,0 +1,113 @@
+"""The registration front-end: viewpoints for models without cameras, and the hypothesis verifier."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import photoreg  # noqa: F401
+from photoreg.geometry.sim3 import Sim3
+from photoreg.geometry.rotation import rotvec_to_matrix
+from photoreg.model import GaussianModel
+from photoreg.registration.hypotheses import Hypothesis
+from photoreg.registration.verify import rank_hypotheses, verify
+from photoreg.registration.views import choose_viewpoints
+
+from _scenes import shell_object
+
+
+def _rotated(model: GaussianModel, seed: int) -> GaussianModel:
+    from scipy.spatial.transform import Rotation
+
+    R = torch.as_tensor(Rotation.random(random_state=seed).as_matrix())
+    return Sim3(torch.tensor(1.0), R, torch.zeros(3, dtype=torch.float64)).apply_to_model(model)
+
+
+def test_a_shell_object_is_viewed_from_outside_whatever_its_up_axis():
+    """A trained object is a surface shell with almost nothing near its centre: from inside, every
+    view is a close-up blur (the old rule called it "hollow" and looked from inside)."""
+    obj = shell_object(seed=0)
+    for seed in (0, 1):
+        cams, info = choose_viewpoints(_rotated(obj, seed), n=6, width=64, height=48)
+        assert info["chosen"].startswith("outside"), info
+        for c in cams:  # every camera outside the shell, looking at it
+            assert float(c.center.norm()) > 1.5
+            assert float(torch.dot(c.R[2], -c.center / c.center.norm())) > 0.95
+
+
+def test_a_room_is_covered_by_the_chosen_viewpoints():
+    """A room (the demo's, open at the top): whichever layout the probe renders prefer, the views
+    together see nearly all of it (frustum and front of the cameras), and each view shows the room."""
+    from photoreg.demo.scene import make_room
+    from photoreg.rendering import render
+    from photoreg.rendering.projection import frustum_cull
+
+    room, _ = make_room(seed=0, n_gaussians=20_000)
+    cams, info = choose_viewpoints(room, n=12, width=64, height=48)
+    seen = torch.zeros(len(room), dtype=torch.bool)
+    for c in cams:
+        seen[frustum_cull(room.means, c, 1e-3)] = True
+        assert float((render(room, c).alpha > 0.5).float().mean()) > 0.3
+    assert float(seen.float().mean()) > 0.9, info
+
+
+def test_an_object_inside_background_is_viewed_around_its_core_with_the_background_cropped():
+    """An object (a small textured shell) inside a large sphere of background Gaussians (sky, far
+    walls) that outnumber it: views centred on the bulk would look through the background."""
+    obj = shell_object(seed=1, n=5000, radius=0.5)
+    g = np.random.default_rng(2)
+    bg = shell_object(seed=3, n=9000, radius=12.0)
+    bg = bg.replace(means=bg.means + torch.as_tensor(g.normal(0, 1.5, (len(bg), 3)), dtype=torch.float32),
+                    log_scales=bg.log_scales + math.log(4.0))
+    scene = GaussianModel.concatenate([obj, bg])
+    cams, info = choose_viewpoints(scene, n=6, width=64, height=48)
+    assert info["chosen"] in ("outside_core", "outside_inner"), info
+    centre, radius = info["crop"]
+    assert np.linalg.norm(centre) < 0.3 and 0.4 < radius < 3.0, info["crop"]
+
+
+@pytest.fixture(scope="module")
+def demo_pair():
+    from photoreg.demo.run import make_demo_pair
+
+    return make_demo_pair(0.5, seed=4, n_gaussians=20_000, width=128)
+
+
+def test_the_verifier_prefers_the_true_transform_among_decoys(demo_pair):
+    d = demo_pair
+    truth = d["truth"]
+    pivot = d["model_a"].means.double().mean(0)
+
+    def about_pivot(rotvec, scale=1.0):
+        R = rotvec_to_matrix(torch.as_tensor(rotvec, dtype=torch.float64))
+        D = Sim3(torch.tensor(scale), R, pivot - scale * (R @ pivot))
+        return D @ truth
+
+    decoys = [about_pivot([0, 0, math.radians(8)]), about_pivot([0, 0, 0], 1.15), about_pivot([math.pi, 0, 0]),
+              about_pivot([0.3, -0.2, 0.5], 0.8), Sim3.identity()]
+    hyps = [Hypothesis(T, f"decoy{k}", 1.0) for k, T in enumerate(decoys)] + [Hypothesis(truth, "truth", 0.0)]
+    ranked, margin = rank_hypotheses(d["model_a"], d["model_b"], hyps, d["cams_a"], d["cams_b"],
+                                     extent_a=float(d["meta"]["extent"]))
+    assert ranked[0][0].source == "truth"
+    assert margin > 0.5 * ranked[0][1].score > 0  # the runner-up verifies at less than half as well
+    # the truth's agreeing pixels are in the overlap: their centroid lies inside A's bounds
+    lo, hi = d["model_a"].means.double().min(0).values, d["model_a"].means.double().max(0).values
+    p = torch.as_tensor(ranked[0][1].points)
+    assert bool(((p > lo) & (p < hi)).all())
+
+
+def test_the_verifier_is_invariant_to_the_frames_of_both_models(demo_pair):
+    """Moving A and B by any similarity (and the hypothesis with them) changes nothing it measures
+    beyond rendering rounding: its tolerances are relative."""
+    d = demo_pair
+    ext = float(d["meta"]["extent"])
+    base = verify(d["model_a"], d["model_b"], d["truth"], d["cams_a"], d["cams_b"])
+    G = Sim3(torch.tensor(3.7), rotvec_to_matrix(torch.tensor([0.4, 1.1, -0.3], dtype=torch.float64)),
+             torch.tensor([5.0, -2.0, 1.0], dtype=torch.float64))
+    moved = verify(G.apply_to_model(d["model_a"]), d["model_b"], G @ d["truth"],
+                   [G.apply_to_camera(c) for c in d["cams_a"]], d["cams_b"])
+    assert abs(moved.score - base.score) < 0.02 and base.score > 0.1
+    assert ext > 0
