@@ -455,3 +455,68 @@ def test_render_gradients_wrt_sim3(backend, rv):
             fd = _central_difference(lambda y: float(f(y)), x0, i)
             assert abs(fd) > 1e-4, i
             assert abs(float(g[i]) - fd) <= 1e-5 * abs(fd) + 1e-9, (i, float(g[i]), fd)
+
+
+# --------------------------------------------------------------------------------------------
+# the numba projection fast path (no autograd) against the torch path, float32
+# --------------------------------------------------------------------------------------------
+
+@needs_numba
+@pytest.mark.parametrize("seed", [0, 1])
+def test_projection_fast_path_matches_torch_path_to_float32_rounding(seed):
+    """project() without autograd (numba kernel) and with it (torch ops) on the same float32 model.
+
+    They are NOT bitwise equal on every CPU: torch/MKL's small products and sums are fused or ordered
+    differently per instruction set (measured on an AMD EPYC: 1-2 ulp in means2d and depths, ~4 ulp in
+    the conics). Bound: each path is a float32 evaluation of the same ~30-operation expressions, so
+    each lies within C * kappa * eps32 * max|v| of the float64 evaluation on the same inputs, with
+    kappa the condition number of the 2x2 determinant the conics divide by (1 for the other outputs)
+    and C = 64 (measured <= 6 on this scene; a relative error of 1e-4, a real bug, is ~1700 eps).
+    The integer outputs (culling index, ceil'd radii) must agree exactly where no value lies within
+    rounding of its decision boundary, which the scene is checked for."""
+    from photoreg.rendering import projection
+
+    eps32 = 2.0 ** -24
+    cam = make_camera(width=64, height=48)
+    m64 = random_scene(cam, 600, 3, seed=seed, fill=1.3)  # some centres outside the image: culling acts
+    m = GaussianModel(**{k: v.float() for k, v in m64.tensors().items()})
+    assert len(m) >= projection.FAST_PATH_MIN
+    with torch.no_grad():
+        assert projection._fast_path_ok(*(getattr(m, k) for k in KEYS))
+        fast = _project(m, cam)
+    torch_ = _project(GaussianModel(**{k: v.clone().requires_grad_(True) for k, v in m.tensors().items()}), cam)
+    oracle = _project(GaussianModel(**{k: v.double().requires_grad_(True) for k, v in m.tensors().items()}), cam)
+    assert 0 < len(oracle.index) < len(m)
+
+    # decisions: far from their thresholds in float64, so both float32 paths take the same ones
+    with torch.no_grad():
+        cn = oracle.conics.detach()  # (a, b, c) / det of the 2D covariance [[a, b], [b, c]]
+        idet = cn[:, 0] * cn[:, 2] - cn[:, 1] ** 2
+        a, c, det = cn[:, 2] / idet, cn[:, 0] / idet, 1.0 / idet
+        mid = 0.5 * (a + c)
+        r3 = 3.0 * torch.sqrt(mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1)))
+        assert float((r3 - torch.round(r3)).abs().min()) > 1e-4  # ceil(r3): r3 is ~10, rounding ~1e-6
+        m2d, rad = oracle.means2d.detach(), oracle.radii
+        gap = torch.stack([m2d[:, 0] + rad, m2d[:, 0] - rad - cam.width, m2d[:, 1] + rad, m2d[:, 1] - rad - cam.height], 1)
+        assert float(gap.abs().min()) > 1e-3  # the on-screen test of each footprint
+        pc = m.means.double() @ cam.R.T + cam.t
+        u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
+        v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+        mw, mh = 0.15 * cam.width, 0.15 * cam.height
+        edge = torch.stack([u + mw, cam.width + mw - u, v + mh, cam.height + mh - v], 1).abs().min(1).values
+        assert float(edge.min()) > 1e-3  # the cull's u/v tests (float32 rounding of u, v: ~1e-5 px)
+    for p in (fast, torch_):
+        assert torch.equal(p.index, oracle.index)
+        assert torch.equal(p.radii, oracle.radii.to(p.radii.dtype))
+
+    cn = oracle.conics.detach()
+    kappa = ((cn[:, 0] * cn[:, 2]).abs() + cn[:, 1] ** 2) / (cn[:, 0] * cn[:, 2] - cn[:, 1] ** 2).abs()
+    for name, k in (("means2d", 1.0), ("conics", float(kappa.max())), ("colors", 1.0), ("depths", 1.0),
+                    ("opacities", 1.0)):
+        want = getattr(oracle, name).detach()
+        bound = 64 * k * eps32 * float(want.abs().max())
+        for path, p in (("fast", fast), ("torch", torch_)):
+            got = getattr(p, name).detach()
+            assert got.dtype == torch.float32, (path, name)
+            err = float((got.double() - want).abs().max())
+            assert err <= bound, (path, name, err / (eps32 * float(want.abs().max())))

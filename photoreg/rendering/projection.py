@@ -113,8 +113,12 @@ def _project_covariances_torch(means, cov_world, sh, R, t, intrinsics, *, near: 
 # on CPU, measured: `means @ R.T`, the covariance einsum and the 3-vector norms are sequential
 # fused multiply-adds (_fma); the batched M @ M^T, the SH einsum and the quaternion (4-vector)
 # norm are sequential plain products and sums; `fx / z` is z.reciprocal() * fx; exp() and
-# sigmoid() stay in torch. The outputs are then bitwise those of the torch path
-# (benchmarks/register.py --check compares the two paths); a BLAS that sums in another order would differ in the last bit.
+# sigmoid() stay in torch. On the Intel Xeon (AVX-512) where this was measured the outputs were then
+# bitwise those of the torch path (benchmarks/register.py --check compares the two paths), but that is
+# not a property of the code: torch/MKL picks its kernels per instruction set, and on an AMD EPYC (AVX2)
+# the two paths differ by a few ulp (7.6e-6 px in means2d near 73 px, 2.4e-7 in depths, ~4 eps * max|v|
+# in the conics). Rely on agreement to float32 rounding only
+# (tests/test_render.py::test_projection_fast_path_matches_torch_path_to_float32_rounding).
 # --------------------------------------------------------------------------------------------
 
 try:
