@@ -152,13 +152,22 @@ def test_matches_dense_reference(seed):
         scale = b.abs().max().item()
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9 * scale, msg=name)
 
-    # float32 kernels: forward to 1e-5, gradients to 1e-4 relative
+    # float32 inputs: the kernels convert them to float64 and do all per-pixel arithmetic there, then
+    # round once to float32. The reference is the same float32 values in float64, so the bound is
+    # half an ulp, <= eps32 * |v|, plus float64 error (~K * eps64 for K <= ~60 Gaussians a pixel:
+    # negligible) -- on any CPU. 4 * eps32 * max|v| (1e-6 on depths ~5, 2.4e-7 on rgb) leaves room;
+    # every decision (1/255, 0.99, 1e-4) is taken in float64 on the same values on both sides (the
+    # nearest is 6e-7 relative from its threshold in these scenes, 1e9 float64 ulps).
+    # Gradients: the loss weights are rounded to float32 for the float32 run (relative eps32 each),
+    # so only a relative bound of a few eps32 * sum|w J| applies; measured <= 1e-7 of max|g|,
+    # the 1e-4 tolerance is a 1000x margin (a wrong gradient term is O(1) relative).
+    eps32 = 2.0 ** -24
     scene32 = [t.to(torch.float32) for t in scene]
     ref_out32, ref_g32 = _run(dense_reference, scene32, W, H, torch.float64, weights)
     out32, g32 = _run(nb.composite, scene32, W, H, torch.float32, weights)
     for a, b in zip(out32, ref_out32):
         assert a.dtype == torch.float32
-        torch.testing.assert_close(a.double(), b, rtol=0, atol=1e-5)
+        torch.testing.assert_close(a.double(), b, rtol=0, atol=4 * eps32 * float(b.abs().max()))
     for name, a, b in zip(NAMES, g32, ref_g32):
         assert a.dtype == torch.float32
         scale = b.abs().max().item()
@@ -291,7 +300,8 @@ def test_deterministic_and_input_handling():
         assert torch.equal(a, b)
     ref = dense_reference(means.double(), conics.double(), colors.double(), opac.double(),
                           depths.double(), radii.double(), 40, 24)
-    torch.testing.assert_close(outs[0][0].double(), ref[0], rtol=0, atol=1e-5)
+    # float64 kernels rounded once to float32 (see test_matches_dense_reference): <= eps32 * max|rgb|
+    torch.testing.assert_close(outs[0][0].double(), ref[0], rtol=0, atol=4 * 2.0 ** -24 * float(ref[0].abs().max()))
 
 
 def test_parallel_matches_serial_bitwise(monkeypatch):

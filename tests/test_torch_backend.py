@@ -222,9 +222,16 @@ def test_float32_indefinite_conics_finite_gradients_equal_float64(name):
     out64, g64 = _grads(fn, scene, W, H, F64)
     out32, g32 = _grads(fn, scene, W, H, F32)
     assert float(out64[2].max()) > 0.5  # something is drawn
+    # Bound (float32 arithmetic against float64 on the same values): per pixel sigma, exp, a product of
+    # at most K = 5 factors (1 - alpha) and a sum of K + 1 terms, each a few eps32 relative, so
+    # |err| <= ~(4K + 8) eps32 * max(1, |v|) ~ 30 eps32; measured 2.1 eps32 (AMD EPYC). 1e-5 is
+    # 168 eps32: a 5x margin over the bound, and a dropped/extra Gaussian (>= 1/255) still fails.
+    # No alpha lies within rounding of a threshold: the drawn ones are broad and definite.
     for a, b in zip(out64, out32):
         assert torch.isfinite(b).all()
         torch.testing.assert_close(b.to(F64), a, rtol=0, atol=1e-5 * max(1.0, float(a.abs().max())))
+    # gradients: measured <= 5e-7 of max|g|; 1e-4 is a 200x margin (float32 loss weights and K-term
+    # sums of float32 products, cancelling, give no tighter uniform bound)
     for a, b in zip(g64, g32):
         assert torch.isfinite(b).all(), b
         torch.testing.assert_close(b.to(F64), a, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
@@ -238,8 +245,12 @@ def test_float32_indefinite_conics_match_numba():
     scene = _indefinite_scene()
     out_nb, g_nb = _grads(nb.composite, scene, W, H, F32)
     out_t, g_t = _grads(tb.composite_tiled, scene, W, H, F32)
+    # not bitwise: numba composites in float64 and rounds once, torch_backend in float32. Bound: the
+    # float32 one's error (<= ~30 eps32 * max(1, |v|), see above; depths reach 4.4) plus half an ulp,
+    # i.e. ~1.3e-5 on depth in the worst case; measured 2 eps32 * max(1, |v|) = 5e-7. Scaled like the
+    # test above (1e-5 * max(1, |v|)) so the bound fits on every output.
     for a, b in zip(out_nb, out_t):
-        torch.testing.assert_close(b, a, rtol=0, atol=1e-5)
+        torch.testing.assert_close(b, a, rtol=0, atol=1e-5 * max(1.0, float(a.abs().max())))
     for a, b in zip(g_nb, g_t):
         assert torch.isfinite(b).all()
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
