@@ -4,9 +4,9 @@ plots as inline SVG; no network, no external files).
 Shown: renders of A, B and the fused model side by side at the same viewpoints (A's cameras of the
 top-ranked pairs), before registration (B as it was, in its own frame) and after (B mapped by the
 result); the colour difference |A - B| where both models cover the pixel; the photometric loss over
-the refinement iterations; the matched image pairs with their matches (SIFT, recomputed on the
-rendered views for the page; green = consistent with a RANSAC fundamental matrix, red = not);
-per-stage timings; the transform and the confidence evidence.
+the refinement iterations; every hypothesis with its verification; the keypoint correspondences
+registration used (stored in the result; green = RANSAC inlier, red = not); per-stage timings; the
+transform and the confidence evidence.
 """
 
 from __future__ import annotations
@@ -95,31 +95,17 @@ def _timings_svg(timings: dict) -> str:
             f'aria-label="timings">{"".join(bars)}</svg>')
 
 
-def _matches_image(img_a: np.ndarray, img_b: np.ndarray) -> tuple[np.ndarray, int, int]:
+def _draw_matches(img_a: np.ndarray, img_b: np.ndarray, uv_a, uv_b, inlier) -> np.ndarray:
     import cv2
 
-    ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (img_a, img_b))
-    sift = cv2.SIFT_create(nfeatures=1000)
-    ka, da = sift.detectAndCompute(ga, None)
-    kb, db = sift.detectAndCompute(gb, None)
-    h, w = img_a.shape[:2]
-    canvas = np.concatenate([img_a, img_b], axis=1).copy()
-    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
-        return canvas, 0, 0
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    if len(good) < 8:
-        return canvas, len(good), 0
-    pa = np.float32([ka[m.queryIdx].pt for m in good])
-    pb = np.float32([kb[m.trainIdx].pt for m in good])
-    _, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.5, 0.999)
-    inl = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(good), bool)
-    for (xa, ya), (xb, yb), ok in zip(pa, pb, inl):
+    w = img_a.shape[1]
+    canvas = np.ascontiguousarray(np.concatenate([img_a, img_b], axis=1))
+    for (xa, ya), (xb, yb), ok in zip(uv_a, uv_b, inlier):
         colour = (40, 200, 60) if ok else (220, 40, 40)
         cv2.line(canvas, (int(xa), int(ya)), (int(xb) + w, int(yb)), colour, 1, cv2.LINE_AA)
         cv2.circle(canvas, (int(xa), int(ya)), 2, colour, -1)
         cv2.circle(canvas, (int(xb) + w, int(yb)), 2, colour, -1)
-    return canvas, len(good), int(inl.sum())
+    return canvas
 
 
 def build_report(model_a, model_b, result, cameras_a=None, cameras_b=None, config=None, *,
@@ -135,8 +121,8 @@ def build_report(model_a, model_b, result, cameras_a=None, cameras_b=None, confi
     _, extent_a, _ = robust_bounds(model_a)
     near = 1e-3 * extent_a
     backend = config.backend
-    cams_a = _cameras_for(model_a, cameras_a, config, "A")
-    cams_b = _cameras_for(model_b, cameras_b, config, "B")
+    cams_a, _, _ = _cameras_for(model_a, cameras_a, config, "A")
+    cams_b, _, _ = _cameras_for(model_b, cameras_b, config, "B")
     pairs = result.pairs or []
     view_ids = []
     for p in pairs:
@@ -176,13 +162,19 @@ def build_report(model_a, model_b, result, cameras_a=None, cameras_b=None, confi
         rows.append("\n".join(row))
 
     match_rows = []
-    for p in pairs[:3]:
-        ca, cb = cams_a[p["a"]].resized(_W), cams_b[p["b"]].resized(_W)
+    for m in result.stages.get("coarse", {}).get("matches", [])[:3]:  # the correspondences registration used
+        ca, cb = cams_a[m["a"]].resized(_W), cams_b[m["b"]].resized(_W)
         ia = _u8(_render(model_a, ca, backend, near).rgb)
         ib = _u8(_render(model_b, cb, backend, 1e-3 * robust_bounds(model_b)[1]).rgb)
-        canvas, n_good, n_inl = _matches_image(ia, ib)
-        match_rows.append(_img(_png(canvas), f"A {p['camera_a']} / B {p['camera_b']}: retrieval score "
-                                             f"{p['score']:.3g}; {n_good} SIFT matches, {n_inl} inliers"))
+        f = _W / m["width"]
+        canvas = _draw_matches(ia, ib, np.asarray(m["uv_a"]) * f, np.asarray(m["uv_b"]) * f, np.asarray(m["inlier"]))
+        match_rows.append(_img(_png(canvas), f"A {cams_a[m['a']].name} / B {cams_b[m['b']].name}: "
+                                             f"{len(m['inlier'])} correspondences, {sum(m['inlier'])} RANSAC inliers"))
+    hyp_rows = "".join(
+        f"<tr><td>{k + 1}</td><td>{html.escape(h['source'])}</td><td>{h['score']:.4g}</td>"
+        f"<td>{h['verified']['score']:.4f}</td><td>{h['verified']['covisible']:.3f}</td>"
+        f"<td>{h['transform']['scale']:.5g}</td></tr>"
+        for k, h in enumerate(result.stages.get("hypotheses", [])))
 
     coarse = result.stages.get("coarse", {})
     ref = result.stages.get("refine", {})
@@ -205,7 +197,8 @@ def build_report(model_a, model_b, result, cameras_a=None, cameras_b=None, confi
         renders="\n".join(rows), loss=_loss_svg(ref.get("history", [])),
         loss_note=(f"loss {ref['loss_initial']:.5f} -> {ref['loss_final']:.5f} in {ref['iterations']} iterations"
                    if ref else ""),
-        matches="\n".join(match_rows) or "<p>No image pairs.</p>",
+        matches="\n".join(match_rows) or "<p>No keypoint correspondences were used.</p>",
+        hypotheses=hyp_rows or "<tr><td colspan=6>none</td></tr>",
         timings=_timings_svg(result.timings), total=f"{result.timings.get('total', 0.0):.1f}")
 
 
@@ -251,9 +244,14 @@ window.addEventListener("load", function () {{
 {renders}
 <h2>Photometric loss over the refinement</h2>
 {loss}<p>{loss_note}</p>
-<h2>Matched image pairs</h2>
-<p>The top-ranked cross-model pairs; matches recomputed with SIFT on the rendered views for this page
-(green: consistent with a RANSAC fundamental matrix, red: rejected).</p>
+<h2>Hypotheses</h2>
+<p>Every generator's Sim(3) hypotheses, ranked by the verifier (the share of pixels where A and T(B) show
+the same surface); the first went to refinement.</p>
+<table><tr><th>#</th><th>generator</th><th>its own score</th><th>verified</th><th>covisible</th><th>scale</th></tr>
+{hypotheses}</table>
+<h2>Keypoint correspondences used</h2>
+<p>The correspondences the keypoint generator pooled, as registration stored them, on the view pairs it
+used (green: RANSAC Sim(3) inlier, red: outlier).</p>
 <div class="row">{matches}</div>
 <h2>Confidence evidence</h2>
 <table>{ev_rows}</table>

@@ -19,9 +19,19 @@ def report(tmp_path_factory):
 
     d = make_demo_pair(0.5, 0, 4000)
     cams_a, cams_b = d["cams_a"], d["cams_b"]
+    # correspondences as registration stores them: B's points projected into B's and (by the truth) A's view
+    pts = d["model_b"].means.double()[::50][:40]
+    assert len(pts) == 26  # the page's caption below counts them
+    uv_b = cams_b[0].project(pts)[0].numpy()
+    uv_a = cams_a[0].project(d["truth"].apply(pts))[0].numpy()
+    matches = [{"a": 0, "b": 0, "width": cams_a[0].width, "uv_a": uv_a.tolist(), "uv_b": uv_b.tolist(),
+                "inlier": [k % 4 != 0 for k in range(len(pts))]}]
+    hyps = [{"source": "keypoints", "score": 50.0, "transform": d["truth"].to_dict(),
+             "verified": {"score": 0.31, "covisible": 0.6}},
+            {"source": "axes", "score": 0.2, "transform": d["truth"].to_dict(), "verified": {"score": 0.02, "covisible": 0.3}}]
     result = RegistrationResult(
         d["truth"], True, 0.9, "ok",
-        stages={"coarse": {"n_inliers": 50, "rmse": 0.01},
+        stages={"coarse": {"n_inliers": 50, "rmse": 0.01, "matches": matches}, "hypotheses": hyps,
                 "refine": {"history": [[64, 0, 0.05], [64, 1, 0.04], [128, 0, 0.045], [128, 1, 0.03]],
                            "loss_initial": 0.05, "loss_final": 0.03, "iterations": 2}},
         timings={"views": 1.0, "retrieval": 0.5, "coarse": 0.2, "refine": 3.0, "total": 4.7},
@@ -38,6 +48,9 @@ def test_report_is_self_contained(report):
     assert "<svg" in text and text.count("data:image/png;base64,") >= 8
     assert "src=\"http" not in text and "href=\"http" not in text  # nothing fetched from outside
     assert "loss 0.05000 -> 0.03000 in 2 iterations" in text and "<polyline" in text
+    # the stored correspondences and every hypothesis are what the page shows
+    assert "26 correspondences, 19 RANSAC inliers" in text  # k % 4 != 0 for k < 26
+    assert "<td>keypoints</td>" in text and "<td>axes</td>" in text and "<td>0.3100</td>" in text
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium (bash .ci/run installs Debian's "

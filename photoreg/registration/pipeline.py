@@ -161,6 +161,22 @@ def _generator(name: str):
 GENERATORS = ("keypoints", "features3d", "axes")
 
 
+def _used_matches(coarse, cams_a, cams_b, max_per_pair: int = 400) -> list[dict]:
+    """The keypoint correspondences the coarse stage pooled, per view pair, as pixel positions in
+    each view (at the matching width) with their RANSAC inlier flag: what the report draws."""
+    out = []
+    for k, (i, j) in enumerate(coarse.pairs_used):
+        sel = np.flatnonzero(coarse.pair_ids == k)[:max_per_pair]
+        if len(sel) == 0:
+            continue
+        uv_a, _ = cams_a[i].project(torch.as_tensor(coarse.dst_a[sel]))
+        uv_b, _ = cams_b[j].project(torch.as_tensor(coarse.src_b[sel]))
+        out.append({"a": int(i), "b": int(j), "width": int(cams_a[i].width),
+                    "uv_a": np.round(uv_a.numpy(), 2).tolist(), "uv_b": np.round(uv_b.numpy(), 2).tolist(),
+                    "inlier": [bool(x) for x in coarse.inliers[sel]]})
+    return out
+
+
 def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: RegistrationConfig):
     """(cameras, views) of one model exactly as register() renders them."""
     _, extent, _ = robust_bounds(model)
@@ -252,6 +268,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
             "n_inliers": int(coarse.n_inliers), "inlier_ratio": float(coarse.inlier_ratio),
             "rmse": float(coarse.rmse), "pairs_used": [list(map(int, p)) for p in coarse.pairs_used],
         }
+        stages["coarse"]["matches"] = _used_matches(coarse, cams_a, cams_b)
         if coarse.transform is not None:
             hypotheses.append(Hypothesis(coarse.transform, "keypoints", float(coarse.n_inliers),
                                          {"n_inliers": int(coarse.n_inliers),
