@@ -48,7 +48,9 @@ INLIER_UNITS = 5.0  # RANSAC inlier distance, in A units
 RANSAC_SAMPLES = 20000
 ICP_START_UNITS, ICP_END_UNITS = 8.0, 3.0  # trimmed-ICP pairing distance, shrinking, in A units
 SCORE_UNITS = 3.0  # overlap-score inlier distance, in A units
-ICP_POINTS = 2500  # points per side used by ICP
+ICP_POINTS_FAST = 1500  # points per side in the first ICP of every refined hypothesis
+ICP_POINTS = 4000  # points per side in the polishing ICP of the best POLISHED
+POLISHED = 2
 MIN_REFINED = 4  # hypotheses refined by ICP at least
 ICP_COLOUR_SCALE = 100.0  # ICP pairs by (position / unit, RGB * this): 0.01 of colour weighs 1 unit
 FAILURE_SCORE = 0.05  # symmetric inlier fraction below which a hypothesis is not to be trusted
@@ -63,9 +65,12 @@ def _neighbourhood_blocks(c: Cloud, centres: np.ndarray, cn: np.ndarray, k: int)
     k = dist.shape[1]
     K = len(centres)
     r = np.maximum(dist[:, -1:], 1e-300)  # this neighbourhood's own radius: scale-covariant
-    d = c.points[j] - centres[:, None, :]  # (K, k, 3)
-    dh = d / np.maximum(dist, 1e-300)[:, :, None]
-    nq = c.normals[j]
+    d = (c.points[j] - centres[:, None, :]).astype(np.float32)  # (K, k, 3)
+    dist = dist.astype(np.float32)
+    r = r.astype(np.float32)
+    dh = d / np.maximum(dist, 1e-30)[:, :, None]
+    nq = c.normals[j].astype(np.float32)
+    cn = cn.astype(np.float32)
     alpha = np.abs(np.einsum("ki,kni->kn", cn, nq))
     beta = np.abs(np.einsum("ki,kni->kn", cn, dh))
     gamma = np.abs(np.einsum("kni,kni->kn", nq, dh))
@@ -83,13 +88,13 @@ def _neighbourhood_blocks(c: Cloud, centres: np.ndarray, cn: np.ndarray, k: int)
     mean = d.mean(1)
     dc = d - mean[:, None, :]
     cov = np.einsum("kni,knj->kij", dc, dc) / k
-    ev, evec = np.linalg.eigh(cov + 1e-12 * (r * r)[:, :, None] * np.eye(3))
+    ev, evec = np.linalg.eigh(cov.astype(np.float64) + 1e-12 * (r * r)[:, :, None] * np.eye(3))
     ev = np.maximum(ev, 0)
-    l1 = np.maximum(ev[:, 2], 1e-300)
+    l1 = np.maximum(ev[:, 2], 1e-30)
     shape = np.stack([ev[:, 1] / l1, ev[:, 0] / l1, np.abs(np.einsum("ij,ij->i", evec[:, :, 0], cn)),
                       np.linalg.norm(mean, axis=1) / r[:, 0]], 1)
-    rgb = c.colours[j]
-    return hist, shape, np.concatenate([rgb.mean(1), rgb.std(1)], 1)
+    rgb = c.colours[j].astype(np.float32)
+    return hist, shape.astype(np.float64), np.concatenate([rgb.mean(1), rgb.std(1)], 1).astype(np.float64)
 
 
 def describe(cloud: Cloud, keypoints: np.ndarray, *, neighbours=NEIGHBOURS, colour_weight=COLOUR_WEIGHT
@@ -108,16 +113,17 @@ def describe(cloud: Cloud, keypoints: np.ndarray, *, neighbours=NEIGHBOURS, colo
 
 def _match(da: np.ndarray, db: np.ndarray, ratio: float = RATIO) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correspondences (ia, ib, weight): mutual nearest neighbours (weight 1) plus ratio-test survivors."""
-    ta, tb = torch.from_numpy(da), torch.from_numpy(db)
-    D = torch.cdist(tb, ta)  # (Kb, Ka)
+    ta, tb = torch.from_numpy(da).float(), torch.from_numpy(db).float()
+    D = torch.cdist(tb, ta).double()  # (Kb, Ka)
     v2, j2 = D.topk(2, dim=1, largest=False)
+    va2, ja2 = D.T.contiguous().topk(2, dim=1, largest=False)
+    va2, ja2 = va2.T, ja2.T
     b2a = j2[:, 0].numpy()
-    a2b = D.argmin(dim=0).numpy()
+    a2b = ja2[0].numpy()
     ib = np.arange(len(db))
     mutual = a2b[b2a] == ib
     r = (v2[:, 0] / v2[:, 1].clamp_min(1e-12)).numpy()
     keep = mutual | (r < ratio)
-    va2, ja2 = D.topk(2, dim=0, largest=False)
     ra = (va2[0] / va2[1].clamp_min(1e-12)).numpy()
     extra_a = np.flatnonzero((ra < ratio) & (b2a[a2b] != np.arange(len(da))))
     ia = np.concatenate([b2a[keep], extra_a])
@@ -152,6 +158,25 @@ def _frames(d: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ln = np.linalg.norm(n_perp, axis=1)
     e2 = n_perp / np.maximum(ln, 1e-300)[:, None]
     return np.stack([e1, e2, np.cross(e1, e2)], 2), ln
+
+
+def _inlier_scores(s, R, t, pa, na, pb, nb, w, thr, normal_cos, chunk=2048):
+    """Weighted count of correspondences within thr (A units) whose normals agree, for each
+    hypothesis (s, R, t), with |s R b + t - a|^2 and |a^T R n_b| expanded into BLAS products."""
+    Rf = R.reshape(len(s), 9)
+    PP = (pa[:, :, None] * pb[:, None, :]).reshape(len(pa), 9)  # a_i b_j
+    NN = (na[:, :, None] * nb[:, None, :]).reshape(len(pa), 9)
+    a2, b2 = (pa * pa).sum(1), (pb * pb).sum(1)
+    out = np.zeros(len(s))
+    for i0 in range(0, len(s), chunk):
+        sl = slice(i0, i0 + chunk)
+        ss, tt = s[sl, None], t[sl]
+        Rtt = np.einsum("nji,nj->ni", R[sl], tt)  # R^T t
+        err2 = (ss * ss * b2[None] + a2[None] + (tt * tt).sum(1)[:, None] - 2 * tt @ pa.T
+                + 2 * ss * (Rtt @ pb.T) - 2 * ss * (Rf[sl] @ PP.T))
+        cos = np.abs(Rf[sl] @ NN.T)
+        out[sl] = ((err2 < thr * thr) & (cos >= normal_cos)) @ w
+    return out
 
 
 def _ransac(pa, na, pb, nb, w, unit_a, unit_b, rng, *, samples=RANSAC_SAMPLES, inlier_units=INLIER_UNITS,
@@ -197,14 +222,12 @@ def _ransac(pa, na, pb, nb, w, unit_a, unit_b, rng, *, samples=RANSAC_SAMPLES, i
         return []
     t = 0.5 * (pa[i] + pa[j]) - s[:, None] * np.einsum("nij,nj->ni", R, 0.5 * (pb[i] + pb[j]))
     thr = inlier_units * unit_a
-    scores = np.zeros(len(s))
-    for i0 in range(0, len(s), 128):
-        sl = slice(i0, i0 + 128)
-        rb = np.einsum("nij,mj->nmi", R[sl], pb)
-        err2 = ((s[sl, None, None] * rb + t[sl, None, :] - pa[None]) ** 2).sum(2)
-        c = np.abs(np.einsum("nij,mj,mi->nm", R[sl], nb, na))
-        inl = (err2 < thr * thr) & (c >= normal_cos)
-        scores[sl] = (inl * w[None]).sum(1)
+    # preemptive scoring: all hypotheses on a subset of correspondences, the best tenth on all of them
+    sub = np.sort(rng.choice(m, min(m, 256), replace=False))
+    first = _inlier_scores(s, R, t, pa[sub], na[sub], pb[sub], nb[sub], w[sub], thr, normal_cos)
+    best = np.argsort(-first, kind="stable")[: max(200, len(s) // 10)]
+    s, R, t = s[best], R[best], t[best]
+    scores = _inlier_scores(s, R, t, pa, na, pb, nb, w, thr, normal_cos)
     order = np.argsort(-scores, kind="stable")[: top * 5]
     out = []
     for k in order:
@@ -264,9 +287,9 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
     hyps = []
     for k in order:
         T, sc, ninl = kept[k]
-        Tr = icp_sim3(ca, cb, T, start_units=ICP_START_UNITS, end_units=ICP_END_UNITS,
-                      colour_scale=ICP_COLOUR_SCALE, max_points=ICP_POINTS, seed=seed)
-        o = overlap_score(ca, cb, Tr, units=SCORE_UNITS, seed=seed)
+        Tr = icp_sim3(ca, cb, T, iterations=10, start_units=ICP_START_UNITS, end_units=ICP_END_UNITS,
+                      colour_scale=ICP_COLOUR_SCALE, max_points=ICP_POINTS_FAST, seed=seed)
+        o = overlap_score(ca, cb, Tr, units=SCORE_UNITS, max_points=2000, seed=seed)
         info = {"ransac_inliers": ninl, "ransac_score": sc, "pre_score": float(pre[k]),
                 "correspondences": int(len(ia)),
                 "overlap_a": o["fraction_a"], "overlap_b": o["fraction_b"], "rms_units": o["rms_units"],
@@ -274,6 +297,15 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
                 "points_a": len(ca), "points_b": len(cb),
                 "coarse_matrix": T.detach().matrix().tolist(), "reliable": o["fraction"] >= FAILURE_SCORE}
         hyps.append(Hypothesis(Tr.detach(), "features3d", o["fraction"], info))
+    hyps.sort(key=lambda h: -h.score)
+    # polish the best few on more points (the accuracy at low overlap needs them)
+    for h in hyps[:POLISHED]:
+        Tr = icp_sim3(ca, cb, h.transform, iterations=8, start_units=1.5 * ICP_END_UNITS,
+                      end_units=ICP_END_UNITS, colour_scale=ICP_COLOUR_SCALE, max_points=ICP_POINTS, seed=seed)
+        o = overlap_score(ca, cb, Tr, units=SCORE_UNITS, seed=seed)
+        h.transform, h.score = Tr.detach(), o["fraction"]
+        h.info.update(overlap_a=o["fraction_a"], overlap_b=o["fraction_b"], rms_units=o["rms_units"],
+                      reliable=o["fraction"] >= FAILURE_SCORE, polished=True)
     hyps.sort(key=lambda h: -h.score)
     # drop refined duplicates
     out: list[Hypothesis] = []
