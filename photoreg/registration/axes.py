@@ -8,7 +8,8 @@ assignment is tried whose eigenvalues agree (within AXIS_RATIO, after the scale)
 one, all permutations of near-equal axes - each with the 4 sign combinations that make a proper
 rotation. Each seed is refined by a few iterations of symmetric trimmed ICP with scale and ranked by
 the same overlap score as features3d (:func:`hypotheses.overlap_score`: symmetric inlier fraction in
-[0, 1] with position, normal and colour agreement; below ``FAILURE_SCORE``: not to be trusted).
+[0, 1] with position, normal and colour agreement; the same bands: below ``FAILURE_SCORE`` (0.03) no
+alignment, above ``CONFIDENT_SCORE`` (0.1) confident, ambiguous between; info["confidence"]).
 
 It cannot work when the models cover different parts of a scene (their principal frames then differ):
 that is features3d's job.
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from ..geometry.sim3 import Sim3
+from .features3d import confidence
 from .hypotheses import Hypothesis, icp_sim3, model_cloud, overlap_score, sim3_distance, subsample_rate
 
 MAX_POINTS = 20000
@@ -31,7 +33,7 @@ ICP_POINTS = 1500
 AXIS_RATIO = 1.5  # eigenvalue ratio (after scale) under which two axes may be swapped
 ICP_START_UNITS, ICP_END_UNITS, ICP_ITERATIONS = 20.0, 3.0, 12
 SCORE_UNITS = 3.0
-FAILURE_SCORE = 0.05
+FAILURE_SCORE, CONFIDENT_SCORE = 0.03, 0.1  # as features3d (the same score)
 
 
 def principal_frame(points: np.ndarray, trim: float = TRIM):
@@ -94,7 +96,7 @@ def principal_axes_hypotheses(model_a, model_b, *, max_hypotheses: int = 8, seed
             "permutation": list(perm), "signs": list(signs), "seed_scale": float(T0.scale),
             "eigenvalues_a": eva.tolist(), "eigenvalues_b": evb.tolist(),
             "overlap_a": o["fraction_a"], "overlap_b": o["fraction_b"], "rms_units": o["rms_units"],
-            "unit_a": a.unit, "unit_b": b.unit, "reliable": o["fraction"] >= FAILURE_SCORE}))
+            "unit_a": a.unit, "unit_b": b.unit, "confidence": confidence(o["fraction"])}))
     hyps.sort(key=lambda h: -h.score)
     ref = b.points[np.random.default_rng(seed).choice(len(b), min(500, len(b)), replace=False)]
     out: list[Hypothesis] = []

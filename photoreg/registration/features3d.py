@@ -22,9 +22,12 @@ front-end is scale-free: the two models may differ in scale by any factor.
 
 Score: ``score`` = the symmetric inlier fraction after refinement (geometric mean of the fractions of
 A's and B's cloud points that have a neighbour in the other cloud within 3 units with a
-normal agreeing to |cos| >= 0.8), in [0, 1]. Unrelated clouds score below ``FAILURE_SCORE``; hypotheses
-below it are still returned (flagged in info["reliable"] = False) so a verifier can decide, unless
-``min_score`` is given.
+normal agreeing to |cos| >= 0.8 and an RGB within 0.1), in [0, 1]. It is about the overlap fraction
+times the share of overlapping points that find a partner (~0.26 at overlap 0.5, ~0.16 at 0.3, ~0.09 at
+0.15 on the wild pairs). Below ``FAILURE_SCORE`` (0.03): no alignment (random clouds score < 0.01).
+Between that and ``CONFIDENT_SCORE`` (0.1): ambiguous, a verifier must decide (a mirrored copy or
+an unrelated real object reaches 0.05-0.075, as does a true 15 % overlap). info["confidence"] says which
+band ("none", "ambiguous", "confident"); all are returned unless ``min_score`` is given.
 """
 
 from __future__ import annotations
@@ -53,7 +56,12 @@ ICP_POINTS = 4000  # points per side in the polishing ICP of the best POLISHED
 POLISHED = 2
 MIN_REFINED = 4  # hypotheses refined by ICP at least
 ICP_COLOUR_SCALE = 100.0  # ICP pairs by (position / unit, RGB * this): 0.01 of colour weighs 1 unit
-FAILURE_SCORE = 0.05  # symmetric inlier fraction below which a hypothesis is not to be trusted
+FAILURE_SCORE = 0.03  # below: no alignment (a model against a random cloud scores < 0.01)
+CONFIDENT_SCORE = 0.1  # above: no negative we tried reached it (unrelated or mirrored real objects: <= 0.075)
+
+
+def confidence(score: float, failure: float = FAILURE_SCORE, confident: float = CONFIDENT_SCORE) -> str:
+    return "none" if score < failure else ("confident" if score >= confident else "ambiguous")
 
 
 def _neighbourhood_blocks(c: Cloud, centres: np.ndarray, cn: np.ndarray, k: int) -> tuple:
@@ -295,7 +303,7 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
                 "overlap_a": o["fraction_a"], "overlap_b": o["fraction_b"], "rms_units": o["rms_units"],
                 "unit_a": ca.unit, "unit_b": cb.unit, "subsample_rate": rate,
                 "points_a": len(ca), "points_b": len(cb),
-                "coarse_matrix": T.detach().matrix().tolist(), "reliable": o["fraction"] >= FAILURE_SCORE}
+                "coarse_matrix": T.detach().matrix().tolist(), "confidence": confidence(o["fraction"])}
         hyps.append(Hypothesis(Tr.detach(), "features3d", o["fraction"], info))
     hyps.sort(key=lambda h: -h.score)
     # polish the best few on more points (the accuracy at low overlap needs them)
@@ -305,7 +313,7 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
         o = overlap_score(ca, cb, Tr, units=SCORE_UNITS, seed=seed)
         h.transform, h.score = Tr.detach(), o["fraction"]
         h.info.update(overlap_a=o["fraction_a"], overlap_b=o["fraction_b"], rms_units=o["rms_units"],
-                      reliable=o["fraction"] >= FAILURE_SCORE, polished=True)
+                      confidence=confidence(o["fraction"]), polished=True)
     hyps.sort(key=lambda h: -h.score)
     # drop refined duplicates
     out: list[Hypothesis] = []
