@@ -47,6 +47,7 @@ class RegistrationConfig:
     refine_iters: int = 10
     refine_views: int = 10
     depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
+    same_surface_tol: float = 0.05  # refinement compares pixels whose two depths agree within this (0: all)
     min_confidence: float = 0.5
     max_gaussians: int = 1_000_000  # larger models are estimated on their most visible Gaussians (0: all)
     backend: str = "auto"
@@ -338,7 +339,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
 
             ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
                          max_iters=config.refine_iters, backend=config.backend, near=near_a,
-                         depth_weight=config.depth_weight, progress=report)
+                         depth_weight=config.depth_weight, same_surface_tol=config.same_surface_tol,
+                         progress=report)
         levels = {}
         for width, _, loss in ref.history:
             levels.setdefault(width, []).append(loss)

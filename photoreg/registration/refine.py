@@ -67,7 +67,7 @@ _FD_STEP = 1e-6
 class _Level:
     """One resolution level: A's target images, B (already moved by the current estimate), masks."""
 
-    def __init__(self, model_a, model_b, cameras, pivot, extent, backend, near, depth_weight):
+    def __init__(self, model_a, model_b, cameras, pivot, extent, backend, near, depth_weight, same_surface_tol=0.0):
         self.cams, self.pivot, self.extent, self.backend, self.near = cameras, pivot, extent, backend, near
         self.depth_weight = depth_weight
         a_sub = _relevant(model_a, cameras, near)
@@ -84,6 +84,12 @@ class _Level:
         out = self.render_all(np.zeros(7))
         alpha = [o[2] for o in out]
         self.masks = [((t.alpha > 0.5) & (torch.as_tensor(ab) > 0.5)).numpy() for t, ab in zip(self.targets, alpha)]
+        if same_surface_tol:  # only where both show the same surface: where a part of the scene is
+            # missing from one model (partial overlap), both render, but different surfaces
+            for k, (t, o) in enumerate(zip(self.target_np, out)):
+                da = t[1]
+                agree = np.abs(o[1] - da) <= same_surface_tol * np.maximum(da, 1e-12)
+                self.masks[k] = self.masks[k] & agree
         # depth is compared only where both surfaces are solid, so expected depth is well defined
         self.dmasks = [m & (t.alpha.numpy() > 0.95) & (ab > 0.95) for m, t, ab in zip(self.masks, self.targets, alpha)]
         self.n_mask = int(sum(m.sum() for m in self.masks))
@@ -169,7 +175,7 @@ class _Level:
 def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
            backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
-           progress=None) -> RefineResult:
+           same_surface_tol: float = 0.0, progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
@@ -178,14 +184,16 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
     `extent`: 5e-5 is 0.003 deg, below what the renders resolve).
     The residual is the colour difference plus, with weight `depth_weight`, the relative
     difference of rendered depths: images alone barely constrain scale when the cameras are close
-    together (scaling about a camera centre leaves its image unchanged); depth does."""
+    together (scaling about a camera centre leaves its image unchanged); depth does.
+    same_surface_tol > 0 keeps, per level, only pixels whose two depths agree within that relative
+    tolerance: the overlap proper, not pixels where the models show different surfaces."""
     pivot = torch.as_tensor(pivot, dtype=torch.float64)
     history: list = []
     loss_initial, overlap, iters = None, 0.0, 0
     T_cur = T0.detach()
     for width in widths:
         level = _Level(model_a, transform_model(model_b.detach(), T_cur), [c.resized(width) for c in cameras],
-                       pivot, extent, backend, near, depth_weight)
+                       pivot, extent, backend, near, depth_weight, same_surface_tol)
         overlap = level.overlap
         if level.n_mask < 50:
             break
