@@ -195,11 +195,206 @@ def cmd_render(args) -> int:
 
 
 # --- parser ------------------------------------------------------------------------
+EXIT_STATUS = """exit status:
+  0    success
+  1    internal error (a bug: PHOTOREG_DEBUG=1 shows the traceback)
+  2    bad input: a one-line message naming the file or option
+  3    registration failed (confidence below --min-confidence); no fused.ply unless --force
+  4    models left out of the fused model (register with three or more models)
+  130  interrupted (no partial output is left behind)"""
+
+# Examples shown at the end of each command's --help (the command's name -> lines).
+EXAMPLES: dict[str, str] = {
+    "info": """photoreg info model.ply
+  photoreg info scene.spz --json""",
+    "transform": """photoreg transform in.ply out.ply --scale 2 --rotvec 0,0,1.5708 --translate 1,0,0
+  photoreg transform in.ply out.ply --matrix aligned.json   # {"matrix": 4x4, upper 3x3 = s*R}""",
+    "render": """photoreg render model.ply --cameras cameras.json --index 3 -o view.png
+  photoreg render model.ply --cameras sparse/0 --width 256 --depth -o depth.png""",
+    "convert": """photoreg convert model.ply model.spz
+  photoreg convert scene.compressed.ply scene.ply
+  photoreg convert model.ply model.compressed.ply""",
+    "train": """photoreg train data/room -o room.ply                  # images/ + cameras.json, transforms.json,
+                                                       # sparse/0 or poses_bounds.npy
+  photoreg train data/room -o room.ply --iterations 500 --width 128 --max-gaussians 10000""",
+    "register": """photoreg register a.ply b.ply -o out
+  photoreg register a.ply b.ply --cameras-a a/cameras.json --cameras-b b/transforms.json -o out --report
+  photoreg register a.ply b.ply --cameras-a llff/poses_bounds.npy -o out
+  photoreg register m1.ply m2.ply m3.ply --cameras m1.ply=c1.json -o out
+  photoreg register a.ply b.ply --coarse dust3r --dust3r-repo ~/dust3r \\
+      --dust3r-checkpoint ~/DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth -o out""",
+    "finetune": """photoreg finetune a.ply b.ply --data data_a --data data_b --registration out/registration.json -o tuned""",
+    "demo": """photoreg demo -o demo_out
+  photoreg demo --models 4 --layout chain --unrelated 1 -o demo_multi""",
+    "align": """photoreg align model.ply --points gcp.csv -o georef.ply
+  photoreg align model.ply --points two.csv --distance 12.5 -o metric.ply""",
+    "view": """photoreg view a.ply b.ply --registration out/registration.json -o view.html""",
+}
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the epilog's line breaks; appends "(default: X)" to an option's help when it has a
+    meaningful default (not None, not a store_true/false flag) and the help does not say it already."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "%(default)" in h or "default:" in h or "(default" in h:
+            return h
+        d = action.default
+        if d is None or d is argparse.SUPPRESS or isinstance(d, bool) or action.nargs == 0:
+            return h
+        if isinstance(d, (list, tuple)) and not d:
+            return h
+        return f"{h} (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a one-line usage error (exit 2); sub-command parsers inherit it."""
 
+    def __init__(self, *a, **kw):
+        kw.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*a, **kw)
+
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+# --- options generated from a configuration dataclass --------------------------------------------
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _scalar_parser(kind, name: str):
+    def parse(text: str):
+        t = text.strip()
+        if kind is bool:
+            low = t.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"{name}: expected true or false, got {text!r}")
+        try:
+            v = kind(t)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a {_type_name(kind)}, got {text!r}") from None
+        if isinstance(v, float) and not _finite(v):
+            raise argparse.ArgumentTypeError(f"{name}: expected a finite number, got {text!r}")
+        return v
+    return parse
+
+
+def _option_value(text: str):
+    """KEY=VALUE's value: a JSON number, true/false/null, list or object when it parses as one, else the string."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def _key_value(name: str):
+    def parse(text: str):
+        key, eq, value = text.partition("=")
+        if not eq or not key.strip():
+            raise argparse.ArgumentTypeError(f"{name}: expected KEY=VALUE, got {text!r}")
+        return key.strip(), _option_value(value)
+    return parse
+
+
+def add_config_options(parser, cls, helps: dict, *, skip=(), rename=None, choices=None, title=None):
+    """One command-line option per field of dataclass `cls` (generated: new fields appear by
+    themselves). Each option defaults to None (= keep the dataclass's default, shown in the help);
+    `config_from_args` builds the object. bool -> --name/--no-name, tuple -> comma-separated
+    values, dict -> repeatable KEY=VALUE, X | None -> also "none". A field without an entry in
+    `helps` still gets an option, with a generic help naming its type."""
+    import dataclasses
+    import typing
+
+    rename = rename or {}
+    choices = choices or {}
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(title or f"{cls.__name__} options") if title is not False else parser
+    specs = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        tp = hints.get(f.name, str)
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        flag = "--" + rename.get(f.name, f.name.replace("_", "-"))
+        dest = "cfg_" + cls.__name__ + "_" + f.name
+        h = helps.get(f.name, f"{f.name} ({_type_name(tp)}) of {cls.__name__}")
+        args = typing.get_args(tp)
+        optional = type(None) in args
+        base = [a for a in args if a is not type(None)] if args and typing.get_origin(tp) is not tuple else []
+        kind = base[0] if len(base) == 1 else tp
+        if f.name in choices:
+            ch = list(choices[f.name])
+            group.add_argument(flag, dest=dest, choices=ch, default=None,
+                               help=f"{h} (default: {_show(default)})")
+        elif kind is bool:
+            group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
+                               help=f"{h} (default: {'on' if default else 'off'})")
+        elif kind is dict or typing.get_origin(kind) is dict:
+            group.add_argument(flag.rstrip("s") if flag.endswith("options") else flag, dest=dest,
+                               action="append", type=_key_value(flag), metavar="KEY=VALUE", default=None,
+                               help=f"{h}; repeatable, VALUE read as JSON when it is (default: none)")
+        elif kind is tuple or typing.get_origin(kind) is tuple:
+            elem = type(default[0]) if default else float
+            group.add_argument(flag, dest=dest, type=_tuple_parser(elem, flag), default=None,
+                               metavar=",".join([elem.__name__.upper()] * max(len(default or ()), 1)),
+                               help=f"{h}; comma-separated (default: {_show(default)})")
+        elif kind in (int, float, str):
+            parse = _scalar_parser(kind, flag)
+            if optional:
+                inner = parse
+                parse = lambda t, inner=inner: None if t.strip().lower() == "none" else inner(t)  # noqa: E731
+            group.add_argument(flag, dest=dest, type=parse, default=None,
+                               metavar=kind.__name__.upper() + ("|none" if optional else ""),
+                               help=f"{h} (default: {_show(default)})")
+        else:  # a type this generator does not know: a JSON value
+            group.add_argument(flag, dest=dest, type=_option_value, default=None, metavar="JSON",
+                               help=f"{h} (JSON; default: {_show(default)})")
+        specs.append((f.name, dest))
+    parser.set_defaults(**{"_cfg_fields_" + cls.__name__: specs})
+    return specs
+
+
+def _tuple_parser(elem, name: str):
+    scalar = _scalar_parser(elem, name)
+
+    def parse(text: str):
+        vals = [scalar(v) for v in text.split(",") if v.strip()]
+        if not vals:
+            raise argparse.ArgumentTypeError(f"{name}: expected comma-separated values, got {text!r}")
+        return tuple(vals)
+    return parse
+
+
+def _show(v) -> str:
+    if isinstance(v, tuple):
+        return ",".join(map(str, v)) if v else "none"
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if v is None or v == {}:
+        return "none"
+    return str(v)
+
+
+def config_from_args(cls, args, **overrides):
+    """The dataclass `cls` with the fields given on the command line (add_config_options) set,
+    after `overrides`; dict fields are updated key by key."""
+    cfg = cls(**overrides)
+    for name, dest in getattr(args, "_cfg_fields_" + cls.__name__, []):
+        v = getattr(args, dest, None)
+        if v is None:
+            continue
+        if isinstance(getattr(cfg, name), dict):
+            d = dict(getattr(cfg, name))
+            d.update(dict(v))
+            v = d
+        setattr(cfg, name, v)
+    return cfg
 
 
 # Options whose value may start with '-' (a negative number or a list such as -0.3,1,2), which
@@ -233,39 +428,45 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("info", help="summarise a model file")
-    s.add_argument("model")
+    s.add_argument("model", help="model file (.ply, .compressed.ply, .splat, .spz)")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_info)
 
     s = sub.add_parser("transform", help="apply a similarity transform x' = S R x + T to a model")
-    s.add_argument("input")
-    s.add_argument("output")
-    s.add_argument("--scale", type=float)
-    s.add_argument("--rotvec", help="rotation vector RX,RY,RZ in radians")
-    s.add_argument("--translate", help="translation TX,TY,TZ")
-    s.add_argument("--matrix", help='JSON file with a 4x4 "matrix" (upper 3x3 = s*R)')
-    s.add_argument("--overwrite", action="store_true")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("input", help="model file to read")
+    s.add_argument("output", help="model file to write (format from its extension)")
+    s.add_argument("--scale", type=float, help="uniform scale S (default: 1)")
+    s.add_argument("--rotvec", help="rotation vector RX,RY,RZ in radians (default: 0,0,0)")
+    s.add_argument("--translate", help="translation TX,TY,TZ (default: 0,0,0)")
+    s.add_argument("--matrix", help='JSON file with a 4x4 "matrix" (upper 3x3 = s*R), e.g. registration.json\'s '
+                                    'or photoreg align\'s; instead of --scale/--rotvec/--translate')
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_transform)
 
     s = sub.add_parser("render", help="render a model from one of its cameras")
-    s.add_argument("model")
-    s.add_argument("--cameras", required=True, help="cameras.json, transforms.json or a COLMAP sparse model")
-    s.add_argument("--index", type=int, default=0)
+    s.add_argument("model", help="model file")
+    s.add_argument("--cameras", required=True, help="cameras.json, transforms.json, a COLMAP sparse model or "
+                                                    "LLFF poses_bounds.npy")
+    s.add_argument("--index", type=int, default=0, help="which camera of the file (0-based)")
     s.add_argument("-o", "--output", required=True, help="output image (.png)")
     s.add_argument("--depth", action="store_true", help="write a depth image instead of colour")
     s.add_argument("--width", type=int, help="render at this width (intrinsics scaled)")
-    s.add_argument("--backend", default="auto", choices=BACKENDS)
-    s.add_argument("--near", type=float, default=0.01)
-    s.add_argument("--overwrite", action="store_true")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--backend", default="auto", choices=BACKENDS, help="renderer")
+    s.add_argument("--near", type=float, default=0.01, help="near plane distance (model units)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="accepted for symmetry: one render shows no progress")
     s.set_defaults(func=cmd_render)
 
     for register in _extra_commands():
         register(sub)
+    p.epilog = "run 'photoreg COMMAND --help' for a command's options and examples\n\n" + EXIT_STATUS
+    for name, sp in sub.choices.items():
+        ex = EXAMPLES.get(name)
+        sp.epilog = (f"examples:\n  {ex}\n\n" if ex else "") + EXIT_STATUS
     return p
 
 

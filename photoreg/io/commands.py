@@ -51,7 +51,7 @@ def add_commands(sub) -> None:
     s = sub.add_parser("convert", help="convert a model between .ply, .splat, .spz (and read compressed .ply)")
     s.add_argument("input", help="model file (.ply, .compressed.ply, .splat, .spz)")
     s.add_argument("output", help="output model file (.ply, .splat, .spz)")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_convert)

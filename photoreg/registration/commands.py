@@ -44,24 +44,121 @@ def _prepare_outdir(outdir, inputs, overwrite: bool, create: bool = True) -> Pat
     return outdir
 
 
+# Help for every RegistrationConfig / MultiConfig field that has a command-line option; the options
+# themselves are generated from the dataclasses (cli.add_config_options), so a field added there
+# appears by itself (with a generic help until it gets a line here).
+REGISTRATION_HELP = {
+    "retrieval": "view matching across the models: SIFT match counts (no weights) or DINOv2 embeddings "
+                 "(--dinov2-model)",
+    "retrieval_options": "extra option of the retrieval backend (photoreg/registration/retrieval.py)",
+    "coarse": "coarse Sim(3): SIFT keypoints on rendered views with rendered depth (no weights), or the "
+              "paper's DUSt3R/MASt3R (needs --dust3r-repo and --dust3r-checkpoint)",
+    "coarse_options": "extra option of the coarse backend (photoreg/registration/coarse.py), e.g. min_conf=3",
+    "top_k": "cross-model view pairs kept from retrieval for the coarse step",
+    "n_views": "viewpoints rendered per model when it came without cameras",
+    "match_width": "render width in pixels for matching",
+    "scale_stage": "depth-ratio scale: report it (check), use it in place of the coarse scale (on), or skip it (off)",
+    "refine": "photometric refinement through the differentiable renderer",
+    "refine_widths": "render widths of the coarse-to-fine refinement levels",
+    "refine_iters": "refinement iterations per level",
+    "refine_views": "common views rendered per refinement iteration",
+    "depth_weight": "weight of the relative-depth residual in refinement (0: colour only, as the paper)",
+    "min_confidence": "confidence below which registration counts as failed (exit 3)",
+    "max_gaussians": "larger models are estimated on their most visible Gaussians (0: all)",
+}
+MULTI_HELP = {
+    "min_view_matches": "three or more models, sift: verified matches of a model pair's best view pair to register it",
+    "min_similarity": "three or more models, dinov2: cosine similarity of the best view pair to register it",
+    "max_pairs_per_model": "three or more models: register at most this many best-scoring pairs per model "
+                           "(none: all promising pairs)",
+    "optimize": "three or more models: global pose-graph optimisation (off: the spanning tree's poses)",
+    "sigmas": "pose graph: expected edge error in translation (fraction of extent), rotation (rad), log-scale",
+    "huber": "pose graph: Huber threshold on the whitened edge residual",
+    "max_edge_rotation_deg": "pose graph: an edge that disagrees with the optimised poses by more than this "
+                             "rotation (deg) is dropped",
+    "max_edge_scale": "pose graph: ... or by more than this relative scale",
+    "max_edge_translation": "pose graph: ... or by more than this translation (fraction of the first model's extent)",
+    "joint_refine": "three or more models: the photometric step over all overlaps after the pose graph",
+    "joint_sweeps": "three or more models: sweeps of the gauss-seidel joint refinement",
+}
+_REG_CHOICES = {"retrieval": ["sift", "dinov2"], "coarse": ["keypoints", "dust3r"],
+                "scale_stage": ["check", "on", "off"]}
+_MULTI_CHOICES = {"joint_refine": ["photometric", "gauss-seidel", "off"]}
+# Fields with a hand-written option elsewhere (shared by commands that have no RegistrationConfig).
+_REG_SKIP = ("progress", "seed", "backend")
+
+
+def _dust3r_options(args) -> dict:
+    """--dust3r-* as coarse options, checked before any work starts (InputError, exit 2)."""
+    import os
+
+    given = {k: getattr(args, "dust3r_" + k, None) for k in ("repo", "checkpoint", "model_kind")}
+    given = {k: v for k, v in given.items() if v is not None}
+    coarse = getattr(args, "cfg_RegistrationConfig_coarse", None)
+    if coarse != "dust3r":
+        if given:
+            raise InputError(None, "--dust3r-" + next(iter(given)).replace("_", "-") + " needs --coarse dust3r")
+        return {}
+    repo, ckpt = given.get("repo"), given.get("checkpoint")
+    if not repo:
+        raise InputError(None, "--coarse dust3r needs --dust3r-repo DIR (a git checkout of naver/dust3r or "
+                               "naver/mast3r; they are not on PyPI) and --dust3r-checkpoint FILE")
+    if not os.path.isdir(repo):
+        raise InputError(repo, "--dust3r-repo: not a directory")
+    if not any(os.path.isfile(os.path.join(repo, *sub, "dust3r", "inference.py")) for sub in ((), ("dust3r",))):
+        raise InputError(repo, "--dust3r-repo: no dust3r/inference.py here or in its dust3r/ submodule (clone "
+                               "naver/dust3r, or naver/mast3r with --recursive)")
+    if given.get("model_kind") == "mast3r" and not os.path.isdir(os.path.join(repo, "mast3r")):
+        raise InputError(repo, "--dust3r-model-kind mast3r: no mast3r/ package in this checkout")
+    if not ckpt:
+        raise InputError(None, "--coarse dust3r needs --dust3r-checkpoint FILE (e.g. "
+                               "DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth)")
+    if not os.path.exists(ckpt):
+        raise InputError(ckpt, "--dust3r-checkpoint: file not found")
+    if os.path.isfile(ckpt):
+        try:
+            with open(ckpt, "rb"):
+                pass
+        except OSError as e:
+            raise InputError(ckpt, f"--dust3r-checkpoint: cannot read it ({e.strerror})") from None
+    return given
+
+
 def _config(args):
+    from ..cli import config_from_args
     from ..rendering import gsplat_backend
     from .pipeline import RegistrationConfig
 
     if args.backend == "gsplat" and not gsplat_backend.available():
         raise InputError(None, "--backend gsplat needs a CUDA GPU and the gsplat package (pip install -e \".[cuda]\")")
-    cfg = RegistrationConfig(progress=not args.quiet, seed=args.seed, backend=args.backend)
-    if args.no_refine:
-        cfg.refine = False
-    if args.scale_stage:
-        cfg.scale_stage = args.scale_stage
-    if getattr(args, "retrieval", None):
-        cfg.retrieval = args.retrieval
+    dust3r = _dust3r_options(args)
+    cfg = config_from_args(RegistrationConfig, args, progress=not args.quiet, seed=args.seed, backend=args.backend)
     if getattr(args, "dinov2_model", None):
         cfg.retrieval_options["model"] = args.dinov2_model
-    if getattr(args, "coarse", None):
-        cfg.coarse = args.coarse
+    if dust3r:
+        cfg.coarse_options = {**cfg.coarse_options, **dust3r}
+    for name in ("top_k", "n_views", "match_width", "refine_iters", "refine_views"):
+        if getattr(cfg, name) < 1:
+            raise InputError(None, f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
+    if any(w < 8 for w in cfg.refine_widths):
+        raise InputError(None, f"--refine-widths must be widths of at least 8 pixels, got {cfg.refine_widths}")
+    if cfg.depth_weight < 0 or cfg.max_gaussians < 0:
+        raise InputError(None, "--depth-weight and --max-gaussians must not be negative")
+    if not 0 <= cfg.min_confidence <= 1:
+        raise InputError(None, f"--min-confidence must be in [0, 1], got {cfg.min_confidence}")
     return cfg
+
+
+def _multi_config(args):
+    from ..cli import config_from_args
+    from .multi import MultiConfig
+
+    mc = config_from_args(MultiConfig, args)
+    if mc.max_pairs_per_model is not None and mc.max_pairs_per_model < 1:
+        raise InputError(None, f"--max-pairs-per-model must be at least 1 (or none), got {mc.max_pairs_per_model}")
+    if len(mc.sigmas) != 3 or min(mc.sigmas) <= 0:
+        raise InputError(None, f"--sigmas must be three positive numbers, got {mc.sigmas}")
+    return mc
 
 
 def cmd_register(args) -> int:
@@ -73,6 +170,7 @@ def cmd_register(args) -> int:
         from .multi_commands import cmd_register_many
 
         return cmd_register_many(args)
+    config = _config(args)  # option errors (e.g. --coarse dust3r without its checkout) before any work
     outdir = _prepare_outdir(args.output, args.models, args.overwrite, create=False)
     a, b, checks, notes = load_for_registration(args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
@@ -80,7 +178,6 @@ def cmd_register(args) -> int:
     mode = fusion_mode(args.fuse, (cams_a, cams_b))
     if mode == "visibility" and not (cams_a and cams_b):
         raise InputError(None, "--fuse visibility needs --cameras-a and --cameras-b (the cameras each model was built from)")
-    config = _config(args)
     result = register(a, b, cams_a, cams_b, config=config)
     doc = registration_json([Path(p).name for p in args.models], result)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
@@ -269,8 +366,8 @@ def cmd_demo(args) -> int:
         return cmd_demo_many(args)
     if not 0.05 <= args.overlap <= 0.9:
         raise InputError(None, f"--overlap must be in [0.05, 0.9], got {args.overlap}")
-    outdir = _prepare_outdir(args.output, [], args.overwrite)
     config = _config(args)
+    outdir = _prepare_outdir(args.output, [], args.overwrite)
     out = run_demo(args.overlap, args.seed, config=config, n_gaussians=args.gaussians)
     doc = write_demo_outputs(out, outdir, args.overlap, args.seed)
     e = doc["demo"]["errors"]
@@ -308,16 +405,31 @@ def _demo_errors_for_report(e: dict) -> dict:
     return out
 
 
-def _common(s):
+def _common(s, multi: bool = True):
+    from ..cli import add_config_options
+    from .multi import MultiConfig
+    from .pipeline import RegistrationConfig
+
     s.add_argument("-o", "--output", required=True, help="output directory")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--no-refine", action="store_true", help="skip photometric refinement")
-    s.add_argument("--scale-stage", choices=["check", "on", "off"],
-                   help="depth-ratio scale: report it (check, default), use it (on), or skip it")
-    s.add_argument("--backend", default="auto", choices=["auto", "numba", "torch", "gsplat"], help="renderer")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--seed", type=int, default=0, help="random seed (views, RANSAC); the same seed gives the same result")
+    s.add_argument("--backend", default="auto", choices=["auto", "numba", "torch", "gsplat"],
+                   help="renderer: auto picks gsplat on a CUDA GPU, else numba")
+    s.add_argument("--overwrite", action="store_true", help="replace existing output files")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--json", action="store_true", help="print registration.json")
+    add_config_options(s, RegistrationConfig, REGISTRATION_HELP, skip=_REG_SKIP, choices=_REG_CHOICES,
+                       rename={"retrieval_options": "retrieval-option", "coarse_options": "coarse-option"},
+                       title="registration options (RegistrationConfig)")
+    g = s.add_argument_group("DUSt3R / MASt3R (--coarse dust3r; checked before any work starts)")
+    g.add_argument("--dust3r-repo", metavar="DIR", help="git checkout of naver/dust3r or naver/mast3r "
+                                                       "(not on PyPI; CC BY-NC-SA)")
+    g.add_argument("--dust3r-checkpoint", metavar="FILE", help="model checkpoint, e.g. "
+                                                              "DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth")
+    g.add_argument("--dust3r-model-kind", choices=["dust3r", "mast3r"],
+                   help="network kind (default: guessed from the checkpoint's file name)")
+    if multi:
+        add_config_options(s, MultiConfig, MULTI_HELP, choices=_MULTI_CHOICES,
+                           title="three or more models (MultiConfig)")
 
 
 def add_commands(sub) -> None:
@@ -325,7 +437,8 @@ def add_commands(sub) -> None:
 
     s = sub.add_parser("register", help="register model B (and more) into model A's frame and fuse them")
     s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
-    s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP)")
+    s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP, "
+                                       "LLFF poses_bounds.npy)")
     s.add_argument("--cameras-b", help="cameras of the second model")
     s.add_argument("--fuse", choices=["auto", "visibility", "concat", "resolve"], default="auto",
                    help="visibility: drop the Gaussians the other model's cameras contradict (needs both models' "
@@ -333,9 +446,7 @@ def add_commands(sub) -> None:
                         "without cameras); resolve: per voxel, keep the model with the smaller Gaussians")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
     s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
-    s.add_argument("--retrieval", choices=["sift", "dinov2"])
     s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")
-    s.add_argument("--coarse", choices=["keypoints", "dust3r"])
     add_register_options(s)
     _common(s)
     s.set_defaults(func=cmd_register)
@@ -349,17 +460,17 @@ def add_commands(sub) -> None:
     s.add_argument("--registration", help="registration.json of photoreg register: each model's transform into the "
                                           "first model's frame (without it, the models are already in one frame)")
     s.add_argument("-o", "--output", required=True, help="output directory (fused.ply, registration.json, cameras.json)")
-    s.add_argument("--iterations", type=int, default=500)
+    s.add_argument("--iterations", type=int, default=500, help="optimisation steps")
     s.add_argument("--width", type=int, default=200, help="image width in pixels (0: the cameras' own width)")
     s.add_argument("--fixed-transforms", action="store_true", help="keep the transforms, fine-tune only the Gaussians")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--overwrite", action="store_true", help="replace existing output files")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--json", action="store_true", help="print registration.json")
     s.set_defaults(func=cmd_finetune)
 
     s = sub.add_parser("demo", help="built-in demonstration on a procedural room with a known transform")
-    s.add_argument("--overlap", type=float, default=0.5)
+    s.add_argument("--overlap", type=float, default=0.5, help="fraction of the room both models see, in [0.05, 0.9]")
     s.add_argument("--gaussians", type=int, default=40_000, help="Gaussians in the generated scene")
     add_demo_options(s)
     _common(s)

@@ -58,7 +58,7 @@ def _load_models(paths):
 
 def cmd_register_many(args) -> int:
     from ..io import read_cameras, save_model
-    from .commands import _config, _prepare_outdir, cmd_register, write_json
+    from .commands import _config, _multi_config, _prepare_outdir, cmd_register, write_json
     from .multi import register_many
 
     paths = list(args.models)
@@ -77,12 +77,11 @@ def cmd_register_many(args) -> int:
     if args.fuse == "visibility" and not all(cam_files):
         missing = ", ".join(p for p, f in zip(paths, cam_files) if not f)
         raise InputError(None, f"--fuse visibility needs every model's cameras (--cameras MODEL=FILE); none for {missing}")
+    config, multi_config = _config(args), _multi_config(args)
     outdir = _prepare_outdir(args.output, paths, args.overwrite)
     models, notes = _load_models(paths)
     cameras = [read_cameras(f) if f else None for f in cam_files]
-    from .multi import MultiConfig
-
-    result = register_many(models, cameras, config=_config(args), multi_config=MultiConfig(joint_refine=args.joint_refine))
+    result = register_many(models, cameras, config=config, multi_config=multi_config)
     files = [Path(p).name for p in paths]
     doc = result.to_dict(files)
     for entry, p, cf in zip(doc["models"], paths, cam_files):
@@ -150,13 +149,14 @@ def report_many(args, result, files, outdir, wrote_fused, extra: str = ""):
 def cmd_demo_many(args) -> int:
     from ..demo.multi import run_demo_many
     from ..io import save_model, write_cameras_json
-    from .commands import _config, _prepare_outdir, write_json
+    from .commands import _config, _multi_config, _prepare_outdir, write_json
 
     n = args.models
     if not 2 <= n <= 12:
         raise InputError(None, f"--models must be between 2 and 12, got {n}")
+    config, multi_config = _config(args), _multi_config(args)
     outdir = _prepare_outdir(args.output, [], args.overwrite)
-    out = run_demo_many(n, args.layout, args.seed, config=_config(args), n_gaussians=args.gaussians,
+    out = run_demo_many(n, args.layout, args.seed, config=config, multi_config=multi_config, n_gaussians=args.gaussians,
                         unrelated=args.unrelated)
     d, result = out["data"], out["result"]
     files = [f"model_{k:02d}.ply" for k in range(len(d["models"]))]
@@ -190,8 +190,6 @@ def cmd_demo_many(args) -> int:
 def add_register_options(s) -> None:
     s.add_argument("--cameras", action="append", metavar="MODEL=FILE",
                    help="cameras of one model (repeatable), MODEL as given or its file name")
-    s.add_argument("--joint-refine", choices=["photometric", "gauss-seidel", "off"], default="photometric",
-                   help="three or more models: the photometric step over all overlaps after the pose graph")
 
 
 def add_demo_options(s) -> None:

@@ -11,23 +11,23 @@ from ..errors import InputError
 
 def add_commands(sub) -> None:
     s = sub.add_parser("train", help="train a 3DGS model from posed images (CPU, reduced resolution)")
-    s.add_argument("data", nargs="?", help="folder with images and cameras.json / transforms.json / a COLMAP model "
-                                           "(+ optional SfM points)")
+    s.add_argument("data", nargs="?", help="folder with images and cameras.json / transforms.json / a COLMAP model / "
+                                           "LLFF poses_bounds.npy (+ optional SfM points)")
     s.add_argument("-o", "--output", required=True, help="model file to write (.ply, .splat, .spz)")
     s.add_argument("--images", help="image folder (overrides DATA's)")
-    s.add_argument("--cameras", help="cameras.json, transforms.json or COLMAP model (overrides DATA's)")
+    s.add_argument("--cameras", help="cameras.json, transforms.json, COLMAP model or poses_bounds.npy (overrides DATA's)")
     s.add_argument("--points", help="SfM points (COLMAP points3D.bin/.txt or a .ply) to start from")
     s.add_argument("--distortion", help="COLMAP cameras file with the original photos' distorted camera model "
                                         "(the images are undistorted into the cameras' pinhole model)")
     s.add_argument("--no-points", action="store_true", help="ignore SfM points found in DATA (random init)")
-    s.add_argument("--iterations", type=int, default=2000)
+    s.add_argument("--iterations", type=int, default=2000, help="optimisation steps")
     s.add_argument("--width", type=int, default=200, help="training image width in pixels (0: full size)")
-    s.add_argument("--max-gaussians", type=int, default=30_000)
-    s.add_argument("--sh-degree", type=int, default=3, choices=(0, 1, 2, 3))
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--max-gaussians", type=int, default=30_000, help="densification stops at this many Gaussians")
+    s.add_argument("--sh-degree", type=int, default=3, choices=(0, 1, 2, 3), help="spherical-harmonic degree of the colour")
+    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--overwrite", action="store_true", help="replace existing output files")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_train)
 
 
