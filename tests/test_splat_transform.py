@@ -1,7 +1,8 @@
 """Interoperability with a real peer: PlayCanvas's splat-transform (npm @playcanvas/splat-transform,
 installed by .ci/run). It reads photoreg's transformed and fused models and its .spz/.splat files, and
 its summary statistics / decoded values agree with photoreg's; photoreg reads what it writes (.ply,
-compressed .ply, .spz v3) and decodes the same values it does."""
+compressed .ply, .spz v3 and its default v4) and decodes the same values it does; it reads photoreg's
+.spz (v4 and v3) and compressed .ply."""
 
 import json
 import math
@@ -182,7 +183,7 @@ def test_splat_transform_rotation_matches_photoreg(tmp_path):
 def test_photoreg_reads_splat_transform_outputs(tmp_path, capsys):
     a = _model(seed=4)
     save_model(a, tmp_path / "a.ply")
-    outputs = {"st.ply": [], "st.compressed.ply": [], "st.spz": ["--spz-version", "3"]}
+    outputs = {"st.ply": [], "st.compressed.ply": [], "st.spz": ["--spz-version", "3"], "st4.spz": []}
     for name, opts in outputs.items():
         _st(*opts, tmp_path / "a.ply", tmp_path / name)
         _st(tmp_path / name, tmp_path / f"{name}.csv")  # the peer's own decode of its file
@@ -191,11 +192,43 @@ def test_photoreg_reads_splat_transform_outputs(tmp_path, capsys):
         _assert_same_decode(_columns(m), _csv(tmp_path / f"{name}.csv"), len(a))
         # bounds agree with the original within each format's quantisation
         lo, hi = a.means.min(0).values, a.means.max(0).values
-        tol = {"st.ply": 1e-6, "st.compressed.ply": 6 / 2047, "st.spz": 2.0 ** -12}[name]
+        tol = {"st.ply": 1e-6, "st.compressed.ply": 6 / 2047, "st.spz": 2.0 ** -12, "st4.spz": 2.0 ** -12}[name]
         assert float((m.means.min(0).values - lo).abs().max()) <= tol
         assert float((m.means.max(0).values - hi).abs().max()) <= tol
     assert torch.equal(load_model(tmp_path / "st.ply").means, a.means)
-    # .spz version 4 (its default) is reported clearly, not mis-read
-    _st(tmp_path / "a.ply", tmp_path / "v4.spz")
-    assert main(["info", str(tmp_path / "v4.spz")]) == 2
-    assert "version 4" in capsys.readouterr().err
+    # its default .spz is version 4 (the NGSP zstd container)
+    head = (tmp_path / "st4.spz").read_bytes()[:8]
+    assert head[:4] == b"NGSP" and int.from_bytes(head[4:], "little") == 4
+
+
+def test_photoreg_info_reports_what_splat_transform_reports(tmp_path, capsys):
+    """splat-transform's default .spz and its .compressed.ply: photoreg info's count and bounds are the
+    ones splat-transform's --summary prints for the same file, and every column's min / max / mean agree."""
+    a = _model(seed=5)
+    save_model(a, tmp_path / "a.ply")
+    for name in ("st.spz", "st.compressed.ply"):
+        _st(tmp_path / "a.ply", tmp_path / name)
+        m, cols = _assert_summary_agrees(tmp_path / name)
+        capsys.readouterr()
+        assert main(["info", str(tmp_path / name), "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["count"] == len(a) and info["sh_degree"] == 3
+        for i, axis in enumerate("xyz"):
+            assert abs(info["bbox_min"][i] - cols[axis][0]) <= 2e-5 * max(1, abs(cols[axis][0]))
+            assert abs(info["bbox_max"][i] - cols[axis][1]) <= 2e-5 * max(1, abs(cols[axis][1]))
+
+
+def test_splat_transform_reads_photoreg_spz_v3_v4_and_compressed_ply(tmp_path):
+    from photoreg.io.spz import write_spz
+
+    a = _model(seed=6)
+    write_spz(a, tmp_path / "v4.spz")
+    write_spz(a, tmp_path / "v3.spz", version=3)
+    save_model(a, tmp_path / "c.compressed.ply")
+    assert (tmp_path / "v4.spz").read_bytes()[:4] == b"NGSP"
+    for name in ("v4.spz", "v3.spz", "c.compressed.ply"):
+        _st(tmp_path / name, tmp_path / f"{name}.csv")
+        mine = load_model(tmp_path / name)
+        _assert_same_decode(_columns(mine), _csv(tmp_path / f"{name}.csv"), len(a))
+        # and splat-transform's --summary of photoreg's file agrees with photoreg's decode of it
+        _assert_summary_agrees(tmp_path / name)

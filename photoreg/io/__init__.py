@@ -7,7 +7,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..model import GaussianModel
 from .cameras import read_cameras, read_colmap_cameras_bin, read_colmap_points3d, write_cameras_json
-from .compressed_ply import read_compressed_ply, read_model_ply
+from .compressed_ply import read_compressed_ply, read_model_ply, write_compressed_ply
 from .ply import read_ply, read_ply_vertices, write_ply
 from .splat import read_splat, write_splat
 from .spz import read_spz, write_spz
@@ -16,18 +16,14 @@ __all__ = [
     "read_ply", "write_ply", "read_ply_vertices", "read_cameras", "write_cameras_json",
     "read_colmap_cameras_bin", "read_colmap_points3d", "load_model", "save_model",
     "MODEL_FORMATS", "read_splat", "write_splat", "read_spz", "write_spz", "read_compressed_ply",
+    "write_compressed_ply",
 ]
-
-
-def _write_compressed_ply(model, path):
-    raise InputError(path, "writing SuperSplat compressed PLY is not supported (photoreg reads it); "
-                           "write .spz or .splat for a compact file, or a plain .ply")
 
 
 # extension -> (reader, writer). A .ply is read as compressed PLY when its header says so.
 MODEL_FORMATS = {
     ".ply": (read_model_ply, write_ply),
-    ".compressed.ply": (read_model_ply, _write_compressed_ply),
+    ".compressed.ply": (read_model_ply, write_compressed_ply),
     ".splat": (read_splat, write_splat),
     ".spz": (read_spz, write_spz),
 }

@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 import os
 
+from ..errors import InputError
+
 # What each output format cannot keep, to tell the user.
 _LOSSES = {
     ".splat": "8-bit colour/opacity/rotation, SH degrees 1-3 and extra properties dropped",
     ".spz": "quantised (24-bit positions, 8-bit scales/colour/opacity/SH, 32-bit rotation), "
             "extra properties dropped",
+    ".compressed.ply": "quantised per chunk of 256 (11-10-11-bit positions and log-scales, 8-bit colour/opacity/SH, "
+                       "32-bit rotation), Morton order, extra properties dropped",
 }
 
 
@@ -32,7 +36,14 @@ def cmd_convert(args) -> int:
     with StepBar(["reading", "writing"], not args.quiet) as bar:
         model = load_model(args.input)
         bar.advance()
-        save_model(model, out)
+        if ext == ".spz":
+            from .spz import write_spz
+
+            write_spz(model, out, version=args.spz_version)
+        else:
+            if args.spz_version != 4:
+                raise InputError(None, f"--spz-version is for .spz output, not {ext}")
+            save_model(model, out)
         bar.advance()
     degree_out = 0 if ext == ".splat" else model.sh_degree
     payload = {"input": str(args.input), "output": str(out), "format": ext, "gaussians": len(model),
@@ -48,9 +59,12 @@ def cmd_convert(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("convert", help="convert a model between .ply, .splat, .spz (and read compressed .ply)")
+    s = sub.add_parser("convert", help="convert a model between .ply, .compressed.ply, .splat and .spz")
     s.add_argument("input", help="model file (.ply, .compressed.ply, .splat, .spz)")
-    s.add_argument("output", help="output model file (.ply, .splat, .spz)")
+    s.add_argument("output", help="output model file (.ply, .compressed.ply, .splat, .spz)")
+    s.add_argument("--spz-version", type=int, choices=(3, 4), default=4,
+                   help=".spz output: 4 (zstd streams; what splat-transform and Niantic's library write) or 3 "
+                        "(gzip, for older readers)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="no progress output")
