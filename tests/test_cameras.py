@@ -305,7 +305,7 @@ def test_colmap_errors(tmp_path):
     (tmp_path / "fish" / "cameras.bin").write_bytes(
         struct.pack("<Q", 2) + struct.pack("<iiQQ8d", 1, 5, 10, 10, *[1.0] * 8)
         + struct.pack("<iiQQ3d", 7, 0, 10, 10, 1.0, 5.0, 5.0))
-    with pytest.raises(InputError, match="OPENCV_FISHEYE is not supported"):
+    with pytest.raises(InputError, match=r"OPENCV_FISHEYE \(id 5, a fisheye model\) is not supported"):
         read_cameras(tmp_path / "fish")
     (tmp_path / "fish" / "cameras.bin").write_bytes(struct.pack("<Q", 1) + struct.pack(
         "<iiQQ3d", 7, 42, 10, 10, 1.0, 5.0, 5.0))
@@ -431,3 +431,114 @@ def test_nerfstudio_output_puts_cameras_in_the_exported_frame(tmp_path, monkeypa
     (bad / "dataparser_transforms.json").write_text(json.dumps({"transform": [[1, 0, 0, 0]], "scale": 1.0}))
     with pytest.raises(InputError, match="dataparser_transforms.json"):
         read_cameras(bad)
+
+
+# ------------------------------------------------------------------------------------------
+# LLFF poses_bounds.npy, COLMAP models 12-17, nerfstudio applied_transform / ply_file_path
+# ------------------------------------------------------------------------------------------
+def _llff_row(R_c2w, centre, H, W, focal, near=1.0, far=10.0):
+    """One LLFF row as LLFF's imgs2poses writes it: columns [down, right, backwards] = [y, x, -z] of the
+    OpenCV camera axes, then the centre and (H, W, focal)."""
+    R = np.asarray(R_c2w, float)
+    M = np.stack([R[:, 1], R[:, 0], -R[:, 2], np.asarray(centre, float), [H, W, focal]], axis=1)
+    return np.concatenate([M.reshape(-1), [near, far]])
+
+
+def test_llff_projection_and_image_names(tmp_path):
+    from PIL import Image
+
+    rows = np.stack([_llff_row(R_C2W, C, 100, 200, 100.0), _llff_row(np.eye(3), [0, 0, -5], 100, 200, 100.0)])
+    np.save(tmp_path / "poses_bounds.npy", rows)
+    cams = read_cameras(tmp_path / "poses_bounds.npy")  # no images/: generated names
+    assert [c.name for c in cams] == ["image_000", "image_001"]
+    _check_projection(cams[0])  # the paper camera: (60, 30) at depth 5
+    (tmp_path / "images").mkdir()
+    for name in ("b.png", "a.png"):  # row i <-> i-th name in sorted order
+        Image.new("RGB", (50, 25)).save(tmp_path / "images" / name)
+    cams = read_cameras(tmp_path)  # the folder: poses_bounds.npy found
+    assert [c.name for c in cams] == ["a.png", "b.png"]
+    assert (cams[0].width, cams[0].height, cams[0].cx, cams[0].cy) == (200, 100, 100.0, 50.0)
+    Image.new("RGB", (50, 25)).save(tmp_path / "images" / "c.png")
+    with pytest.raises(InputError, match="2 poses but 3 images"):
+        read_cameras(tmp_path / "poses_bounds.npy")
+    np.save(tmp_path / "bad.npy", rows[:, :15])
+    with pytest.raises(InputError, match=r"\(N, 17\)"):
+        read_cameras(tmp_path / "bad.npy")
+    (tmp_path / "junk.npy").write_bytes(b"not numpy")
+    with pytest.raises(InputError, match="junk.npy"):
+        read_cameras(tmp_path / "junk.npy")
+
+
+def test_real_llff_poses_agree_with_the_colmap_model_made_from_them():
+    """mold_gold_cape ships poses_bounds.npy; its sparse/0 was triangulated with those poses held fixed
+    (SOURCE.txt): the same world-to-camera poses, and the focal length scaled by 912 / 3648."""
+    root = _need("mold_gold_cape")
+    llff = read_cameras(root / "poses_bounds.npy")
+    colmap = {c.name: c for c in read_colmap_model(root / "sparse" / "0")}
+    assert len(llff) == 119 and set(c.name for c in llff) == set(colmap)
+    for c in llff:
+        o = colmap[c.name]
+        assert float((c.R - o.R).abs().max()) < 1e-9 and float((c.t - o.t).abs().max()) < 1e-9
+        small = c.resized(o.width)
+        assert (small.width, small.height) == (o.width, o.height)
+        assert small.fx == pytest.approx(o.fx, rel=1e-9) and small.cx == pytest.approx(o.cx, abs=1e-9)
+
+
+@pytest.mark.parametrize("model,mid,params,why", [
+    ("SIMPLE_DIVISION", 12, [100, 50, 50, 0.1], "division-distortion"),
+    ("DIVISION", 13, [100, 100, 50, 50, 0.1], "division-distortion"),
+    ("SIMPLE_FISHEYE", 14, [100, 50, 50], "fisheye"),
+    ("FISHEYE", 15, [100, 100, 50, 50], "fisheye"),
+    ("EUCM", 16, [100, 100, 50, 50, 0.5, 1.0], "omnidirectional"),
+    ("EQUIRECTANGULAR", 17, [100, 50], "360-degree"),
+])
+def test_colmap_models_12_to_17_are_parsed_and_refused_by_name(tmp_path, model, mid, params, why):
+    # binary cameras.bin: id, model id, width, height, then the model's number of doubles (COLMAP's layout)
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "cameras.bin").write_bytes(struct.pack("<QiiQQ", 1, 1, mid, 100, 100)
+                                                   + struct.pack(f"<{len(params)}d", *params))
+    assert read_colmap_cameras_bin(tmp_path / "bin" / "cameras.bin")[1].model == model
+    (tmp_path / "cameras.txt").write_text(f"1 {model} 100 100 " + " ".join(map(str, params)) + "\n")
+    (tmp_path / "images.txt").write_text("1 1 0 0 0 0 0 5 1 a.png\n\n")
+    assert read_colmap_cameras_txt(tmp_path / "cameras.txt")[1].model == model
+    with pytest.raises(InputError, match=f"COLMAP camera model {model} \\(id {mid}, .*{why}"):
+        read_colmap_model(tmp_path)
+
+
+def test_transforms_applied_transform_back_to_the_colmap_frame(tmp_path):
+    """nerfstudio's colmap_to_json (process_data/colmap_utils.py): c2w = inverse(w2c); c2w[0:3, 1:3] *= -1;
+    c2w = c2w[[0, 2, 1, 3], :]; c2w[2, :] *= -1; applied_transform = eye(4)[:3][[0, 2, 1], :] with row 2
+    negated. frame="colmap" must give back the COLMAP cameras."""
+    from photoreg.io.cameras import read_transforms_json, transforms_points_path
+
+    rng = np.random.default_rng(0)
+    colmap_cams = [Camera.look_at(tuple(rng.uniform(-4, 4, 3)), (0.0, 0.0, 0.0), fov_deg=60, width=64, height=48,
+                                  name=f"f{i}.png") for i in range(3)]
+    frames = []
+    for c in colmap_cams:
+        w2c = np.eye(4)
+        w2c[:3, :3], w2c[:3, 3] = c.R.double().numpy(), c.t.double().numpy()
+        c2w = np.linalg.inv(w2c)
+        c2w[0:3, 1:3] *= -1
+        c2w = c2w[np.array([0, 2, 1, 3]), :]
+        c2w[2, :] *= -1
+        frames.append({"file_path": c.name, "transform_matrix": c2w.tolist()})
+    applied = np.eye(4)[:3, :][np.array([0, 2, 1]), :]
+    applied[2, :] *= -1
+    doc = {"fl_x": colmap_cams[0].fx, "fl_y": colmap_cams[0].fy, "w": 64, "h": 48, "frames": frames,
+           "applied_transform": applied.tolist(), "ply_file_path": "sparse_pc.ply"}
+    (tmp_path / "transforms.json").write_text(json.dumps(doc))
+    back = read_transforms_json(tmp_path / "transforms.json", frame="colmap")
+    for a, b in zip(back, colmap_cams):
+        assert float((a.R.double() - b.R.double()).abs().max()) < 1e-9
+        assert float((a.center.double() - b.center.double()).abs().max()) < 1e-9
+    as_file = read_transforms_json(tmp_path / "transforms.json")
+    assert float((as_file[0].center.double() - torch.tensor(applied[:, :3] @ colmap_cams[0].center.double().numpy())
+                  ).abs().max()) < 1e-9
+    assert transforms_points_path(tmp_path / "transforms.json") is None  # named but absent
+    (tmp_path / "sparse_pc.ply").write_text("ply\n")
+    assert transforms_points_path(tmp_path / "transforms.json") == tmp_path / "sparse_pc.ply"
+    doc.pop("applied_transform")
+    (tmp_path / "plain.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="applied_transform"):
+        read_transforms_json(tmp_path / "plain.json", frame="colmap")

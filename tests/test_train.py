@@ -230,3 +230,34 @@ def test_training_from_a_given_model_keeps_its_sh_bands_active(scene):
                       callback=lambda s, l, p: losses.append(l))
     assert losses[0] < 2e-3, losses
     assert res.model.sh_degree == 3
+
+
+def test_cli_train_on_an_llff_folder(tmp_path, scene):
+    """images/ + poses_bounds.npy (LLFF: columns [down, right, backwards], centre, (H, W, focal); row i is
+    the i-th image in sorted name order), the images at half the poses' resolution as LLFF's images_2."""
+    from PIL import Image
+
+    model, _, _ = scene
+    cams = _cameras(5, 96, 72)
+    (tmp_path / "llff" / "images").mkdir(parents=True)
+    rows = []
+    for k, c in enumerate(cams):
+        with torch.no_grad():
+            rgb = render(model, c.resized(48), backend="numba").rgb
+        Image.fromarray((rgb.clamp(0, 1).numpy() * 255).round().astype(np.uint8)).save(
+            tmp_path / "llff" / "images" / f"img_{k:02d}.png")
+        R = c.R_c2w.double().numpy()
+        M = np.stack([R[:, 1], R[:, 0], -R[:, 2], c.center.double().numpy(), [72, 96, c.fx]], axis=1)
+        rows.append(np.concatenate([M.reshape(-1), [0.5, 20.0]]))
+    np.save(tmp_path / "llff" / "poses_bounds.npy", np.stack(rows))
+    out = tmp_path / "out" / "model.ply"
+    out.parent.mkdir()
+    rc = cli.main(["train", str(tmp_path / "llff"), "-o", str(out), "--iterations", "20", "--width", "48",
+                   "--max-gaussians", "1000", "--quiet", "--json"])
+    assert rc == 0
+    got = read_cameras(out.parent / "cameras.json")
+    assert [c.name for c in got] == [f"img_{k:02d}.png" for k in range(5)]
+    for a, b in zip(got, cams):
+        assert torch.allclose(a.center.double(), b.center.double(), atol=1e-6)
+        assert torch.allclose(a.R.double(), b.R.double(), atol=1e-6)
+        assert abs(a.fx - b.fx / 2) < 1e-6 and a.width == 48

@@ -14,6 +14,18 @@ Formats read by :func:`read_cameras` (auto-detected):
   or ``cameras.txt`` + ``images.txt`` (also found under ``sparse/0`` or ``sparse``).  Pinhole-like
   models (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV) keep f, cx, cy and
   drop the distortion.  COLMAP's pixel convention (pixel centres at +0.5) is photoreg's own.
+  The newer models 12-17 (SIMPLE_DIVISION, DIVISION, SIMPLE_FISHEYE, FISHEYE, EUCM,
+  EQUIRECTANGULAR) are parsed and refused by name (undistort first; 360-degree cameras have no
+  pinhole equivalent), as are the older fisheye models.
+* LLFF ``poses_bounds.npy`` (NeRF's LLFF scenes): an (N, 17) float array, row i for the i-th image
+  in sorted file-name order: a row-major 3x5 matrix (camera-to-world rotation with columns
+  [down, right, backwards], camera centre, then (H, W, focal)) followed by near, far.  To OpenCV
+  axes: R_c2w = [col1, col0, -col2].  The principal point is the image centre (LLFF keeps none).
+  Image names come from the images/ (else images_N/) folder beside it; without one they are
+  ``image_000`` ...
+* nerfstudio ``transforms.json`` extras: ``applied_transform`` (the 3x4 transform nerfstudio applied
+  to the COLMAP world; ``read_transforms_json(path, frame="colmap")`` undoes it, for models trained
+  on the COLMAP model itself) and ``ply_file_path`` (its SfM points, used by ``photoreg train``).
 
 Camera names: INRIA ``img_name``, transforms.json ``file_path``, COLMAP image ``name``.
 COLMAP images are returned sorted by name (as the INRIA trainer orders them); the other formats
@@ -39,8 +51,8 @@ from .safe import atomic_write
 __all__ = [
     "read_cameras", "write_cameras_json", "read_inria_cameras", "read_transforms_json", "read_nerfstudio_output",
     "read_colmap_model", "read_colmap_cameras_bin", "read_colmap_cameras_txt",
-    "read_colmap_images_bin", "read_colmap_images_txt", "read_colmap_points3d",
-    "ColmapCamera", "ColmapImage",
+    "read_colmap_images_bin", "read_colmap_images_txt", "read_colmap_points3d", "read_llff_poses",
+    "transforms_points_path", "ColmapCamera", "ColmapImage",
 ]
 
 _ORTHO_TOL = 1e-3
@@ -309,12 +321,98 @@ def _transforms_cameras(path, data) -> list[Camera]:
     return cams
 
 
-def read_transforms_json(path) -> list[Camera]:
-    """Cameras from a NeRF / instant-ngp / nerfstudio transforms.json (OpenGL axes -> OpenCV)."""
+def read_transforms_json(path, frame: str = "transforms") -> list[Camera]:
+    """Cameras from a NeRF / instant-ngp / nerfstudio transforms.json (OpenGL axes -> OpenCV).
+
+    frame "transforms": as the file has them; "colmap": nerfstudio's ``applied_transform`` (the 3x4
+    matrix ns-process-data applied to the COLMAP world, x_file = A x_colmap + a) undone, so the
+    cameras are in the frame of the COLMAP model the file was made from (where a trainer that reads
+    that COLMAP model, e.g. INRIA's or gsplat's, puts its Gaussians)."""
     data = _load_json(path)
     if not isinstance(data, dict):
         raise InputError(path, "a transforms.json must hold a JSON object with 'frames'")
-    return _transforms_cameras(path, data)
+    cams = _transforms_cameras(path, data)
+    if frame == "transforms":
+        return cams
+    if frame != "colmap":
+        raise ValueError(f"frame must be 'transforms' or 'colmap', not {frame!r}")
+    if "applied_transform" not in data:
+        raise InputError(path, "no 'applied_transform' (not written by nerfstudio's ns-process-data from a "
+                               "COLMAP model): its cameras are already in their own frame")
+    M = _matrix(path, "applied_transform", data["applied_transform"], "applied_transform", (3, 4))
+    A, a = M[:, :3], M[:, 3]
+    s = float(np.cbrt(np.linalg.det(A)))
+    if not (s > 0 and np.abs(A.T @ A - s * s * np.eye(3)).max() <= 1e-5 * s * s):
+        raise InputError(path, "'applied_transform' is not a rotation (times a scale) plus a translation")
+    R = A / s
+    out = []
+    for c in cams:  # x_colmap = R^T (x_file - a) / s: centre moves, camera-to-world rotation turns by R^T
+        R_c2w = c.R.double().numpy().T
+        centre = c.center.double().numpy()
+        out.append(Camera.from_c2w(torch.from_numpy(R.T @ R_c2w), torch.from_numpy(R.T @ (centre - a) / s),
+                                   fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height, name=c.name))
+    return out
+
+
+def transforms_points_path(path) -> Path | None:
+    """A nerfstudio transforms.json's ``ply_file_path`` (its SfM points, in the file's frame) when the
+    file exists, else None."""
+    data = _load_json(path)
+    rel = data.get("ply_file_path") if isinstance(data, dict) else None
+    if not isinstance(rel, str) or not rel:
+        return None
+    p = Path(path).parent / rel
+    return p if p.is_file() else None
+
+
+# --------------------------------------------------------------------------------------------
+# LLFF poses_bounds.npy
+# --------------------------------------------------------------------------------------------
+_IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG"}
+
+
+def _llff_image_names(folder: Path) -> tuple[list[str] | None, Path | None]:
+    for name in ("images", "images_2", "images_4", "images_8"):
+        d = folder / name
+        if d.is_dir():
+            names = sorted(p.name for p in d.iterdir() if p.suffix in _IMAGE_EXTS and not p.name.startswith("."))
+            if names:
+                return names, d
+    return None, None
+
+
+def read_llff_poses(path) -> list[Camera]:
+    """Cameras from an LLFF poses_bounds.npy (see the module docstring for the layout)."""
+    path = Path(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except (ValueError, OSError, EOFError) as e:
+        raise InputError(path, f"not a readable .npy array ({e})") from None
+    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0 or not np.issubdtype(arr.dtype, np.number):
+        raise InputError(path, f"an LLFF poses_bounds.npy is an (N, 17) number array, this one is "
+                               f"{arr.dtype} {tuple(arr.shape)}")
+    arr = arr.astype(np.float64)
+    names, folder = _llff_image_names(path.parent)
+    if names is not None and len(names) != len(arr):
+        raise InputError(path, f"{len(arr)} poses but {len(names)} images in {folder} (LLFF pairs row i with the "
+                               f"i-th image in sorted name order)")
+    cams = []
+    for i, row in enumerate(arr):
+        where = f"row {i}" + (f" ({names[i]!r})" if names else "")
+        if not np.isfinite(row[:15]).all():
+            raise InputError(path, f"{where}: non-finite values")
+        P = row[:15].reshape(3, 5)
+        H, W, focal = P[:, 4]
+        if not (H >= 1 and W >= 1 and abs(H - round(H)) < 1e-3 and abs(W - round(W)) < 1e-3):
+            raise InputError(path, f"{where}: image size H={H:g}, W={W:g} is not a positive whole number of pixels")
+        R_c2w = np.stack([P[:, 1], P[:, 0], -P[:, 2]], axis=1)  # [down, right, back] -> [right, down, forward]
+        w, h = int(round(W)), int(round(H))
+        cams.append(_make_camera(path, where, R_c2w=R_c2w, center=P[:, 3].copy(), fx=focal, fy=focal,
+                                 cx=w / 2, cy=h / 2, width=w, height=h,
+                                 name=names[i] if names else f"image_{i:03d}"))
+    return cams
 
 
 # --------------------------------------------------------------------------------------------
@@ -325,11 +423,18 @@ _COLMAP_MODELS = {
     0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5),
     4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5),
     8: ("SIMPLE_RADIAL_FISHEYE", 4), 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
-    11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16),
+    11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16), 12: ("SIMPLE_DIVISION", 4), 13: ("DIVISION", 5),
+    14: ("SIMPLE_FISHEYE", 3), 15: ("FISHEYE", 4), 16: ("EUCM", 6), 17: ("EQUIRECTANGULAR", 2),
+}
+# Why a model is refused (each is parsed, so a file that mixes models still reads).
+_REFUSED_BECAUSE = {
+    "SIMPLE_DIVISION": "a division-distortion model", "DIVISION": "a division-distortion model",
+    "EUCM": "an enhanced unified (omnidirectional) model", "FOV": "a fisheye model",
+    "EQUIRECTANGULAR": "a 360-degree spherical camera, which has no pinhole equivalent",
 }
 _COLMAP_BY_NAME = {name: (mid, n) for mid, (name, n) in _COLMAP_MODELS.items()}
 _SINGLE_F = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE",
-             "RADIAL_FISHEYE"}
+             "RADIAL_FISHEYE", "SIMPLE_DIVISION", "SIMPLE_FISHEYE"}
 _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"}
 
 
@@ -571,9 +676,11 @@ def read_colmap_model(path) -> list[Camera]:
                                        f"{cam_file.name}")
         c = intr[im.camera_id]
         if c.model not in _PINHOLE_LIKE:
-            raise InputError(cam_file, f"camera {c.camera_id}: model {c.model} is not supported "
-                                       f"(undistort the images first, e.g. colmap "
-                                       f"image_undistorter)")
+            why = _REFUSED_BECAUSE.get(c.model, "a fisheye model" if "FISHEYE" in c.model else "not pinhole-like")
+            fix = ("; photoreg renders pinhole cameras only" if c.model == "EQUIRECTANGULAR" else
+                   " (undistort the images first, e.g. colmap image_undistorter, which writes PINHOLE cameras)")
+            raise InputError(cam_file, f"camera {c.camera_id}: COLMAP camera model {c.model} "
+                                       f"(id {_COLMAP_BY_NAME[c.model][0]}, {why}) is not supported{fix}")
         q = np.array(im.qvec, dtype=np.float64)
         t = np.array(im.tvec, dtype=np.float64)
         if not (np.isfinite(q).all() and np.isfinite(t).all()):
@@ -694,12 +801,12 @@ def read_cameras(path) -> list[Camera]:
             return read_nerfstudio_output(p)
         if _find_colmap(p) is not None:
             return read_colmap_model(p)
-        for name in ("cameras.json", "transforms.json"):
+        for name in ("cameras.json", "transforms.json", "poses_bounds.npy"):
             if (p / name).is_file():
                 return read_cameras(p / name)
         raise InputError(p, "no cameras found in this directory (looked for cameras.json, "
-                            "transforms.json and a COLMAP model: cameras.bin + images.bin or "
-                            "cameras.txt + images.txt, also under sparse/0)")
+                            "transforms.json, a COLMAP model: cameras.bin + images.bin or "
+                            "cameras.txt + images.txt, also under sparse/0, and LLFF poses_bounds.npy)")
     if not p.exists():
         raise InputError(p, "no such file or directory")
     if p.suffix.lower() == ".json":
@@ -714,5 +821,7 @@ def read_cameras(path) -> list[Camera]:
                             "a transforms.json object with 'frames')")
     if p.suffix.lower() in (".bin", ".txt") and p.stem.lower() in ("cameras", "images"):
         return read_colmap_model(p)
+    if p.suffix.lower() == ".npy":
+        return read_llff_poses(p)
     raise InputError(p, "unknown camera file format (supported: INRIA cameras.json, "
-                        "transforms.json, COLMAP cameras/images .bin or .txt)")
+                        "transforms.json, COLMAP cameras/images .bin or .txt, LLFF poses_bounds.npy)")

@@ -78,9 +78,11 @@ def _has_images(d: Path) -> bool:
 def find_dataset_files(folder) -> dict:
     """Locate cameras, images, SfM points and a distortion camera in a data folder.
 
-    cameras: cameras.json, transforms.json or a COLMAP model (the folder itself, sparse/0, sparse);
+    cameras: cameras.json, transforms.json, a COLMAP model (the folder itself, sparse/0, sparse) or
+    LLFF poses_bounds.npy;
     images: images/, else images_2, images_4, images_8 (the first present);
-    points: sparse/0/points3D.bin|txt, sparse/points3D.*, sparse_points/points3D.*, points3D.*;
+    points: sparse/0/points3D.bin|txt, sparse/points3D.*, sparse_points/points3D.*, points3D.*, else a
+    transforms.json's ply_file_path (nerfstudio);
     distortion: a COLMAP cameras_distorted.bin|txt beside the points (the original photos' model)."""
     root = Path(folder)
     if not root.is_dir():
@@ -95,6 +97,8 @@ def find_dataset_files(folder) -> dict:
             if (sub / "images.bin").is_file() or (sub / "images.txt").is_file():
                 found["cameras"] = sub
                 break
+    if "cameras" not in found and (root / "poses_bounds.npy").is_file():  # LLFF
+        found["cameras"] = root / "poses_bounds.npy"
     for name in ("images", "images_2", "images_4", "images_8"):
         if _has_images(root / name):
             found["images"] = root / name
@@ -106,8 +110,15 @@ def find_dataset_files(folder) -> dict:
         for ext in (".bin", ".txt"):
             if (sub / f"cameras_distorted{ext}").is_file() and "distortion" not in found:
                 found["distortion"] = sub / f"cameras_distorted{ext}"
+    if "points" not in found and found.get("cameras") is not None and found["cameras"].name == "transforms.json":
+        from ..io.cameras import transforms_points_path
+
+        ply = transforms_points_path(found["cameras"])  # nerfstudio's ply_file_path
+        if ply is not None:
+            found["points"] = ply
     if "cameras" not in found:
-        raise InputError(root, "no cameras found (looked for cameras.json, transforms.json, a COLMAP model)")
+        raise InputError(root, "no cameras found (looked for cameras.json, transforms.json, a COLMAP model, "
+                               "LLFF poses_bounds.npy)")
     if "images" not in found:
         if "transforms.json" in str(found["cameras"]):
             found["images"] = root  # transforms.json file paths are relative to its folder
