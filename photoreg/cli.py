@@ -476,7 +476,9 @@ def _extra_commands():
 
     from .training.commands import add_commands as add_train_commands  # train
 
-    cmds = [add_io_commands, add_train_commands]
+    from .geometry.commands import add_commands as add_align_commands  # align
+
+    cmds = [add_io_commands, add_train_commands, add_align_commands]
     try:
         from .registration.commands import add_commands
 

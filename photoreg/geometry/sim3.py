@@ -211,3 +211,126 @@ def ransac_sim3(
         best_mask = mask
     model = umeyama(src[best_mask], dst[best_mask], w[best_mask])
     return model, best_mask
+
+
+# --- known point pairs (ground control points, a known distance) --------------------------------
+@dataclass
+class PointFit:
+    """A Sim(3) fitted to model-to-target point pairs (:func:`fit_sim3_points`)."""
+
+    transform: Sim3  # target ~ transform(model point)
+    residuals: np.ndarray  # (N,) |transform(src_i) - dst_i| in target units, every pair
+    inliers: np.ndarray  # (N,) bool: the pairs the final fit used
+    method: str  # "umeyama", "ransac" or "distance"
+    threshold: float | None = None  # the RANSAC inlier distance (target units)
+
+    @property
+    def rms(self) -> float:
+        r = self.residuals[self.inliers]
+        return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
+
+
+def _collinear(x: np.ndarray, rel: float = 1e-6) -> bool:
+    """True when the points lie on a line (or coincide): the second singular value of the centred set
+    is below `rel` times the first (the rotation about that line is then undetermined)."""
+    sv = np.linalg.svd(x - x.mean(0), compute_uv=False)
+    return not (sv[0] > 0 and sv[1] > rel * sv[0])
+
+
+def _lmeds_threshold(src: np.ndarray, dst: np.ndarray, w: np.ndarray, seed: int, samples: int = 1000) -> float:
+    """An inlier distance that outliers do not inflate: least median of squares over minimal 3-point
+    fits (Rousseeuw), s0 = 1.4826 (1 + 5 / (n - 3)) sqrt(min median r^2), threshold 2.5 s0."""
+    import itertools
+
+    use = np.flatnonzero(w > 0)
+    n = len(use)
+    triples = list(itertools.combinations(range(n), 3))
+    if len(triples) > samples:
+        rng = np.random.default_rng(seed)
+        triples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(samples)]
+    S, D = torch.from_numpy(src[use]), torch.from_numpy(dst[use])
+    best = math.inf
+    for tri in triples:
+        idx = list(tri)
+        if _collinear(src[use][idx]) or _collinear(dst[use][idx]):
+            continue
+        r = (umeyama(S[idx], D[idx]).apply(S) - D).norm(dim=1).numpy()
+        best = min(best, float(np.median(r * r)))
+    if not math.isfinite(best):
+        return math.inf
+    return 2.5 * 1.4826 * (1 + 5 / max(n - 3, 1)) * math.sqrt(best)
+
+
+def fit_sim3_points(src, dst=None, weights=None, *, distance: float | None = None, ransac: bool | None = None,
+                    threshold: float | None = None, seed: int = 0) -> PointFit:
+    """The Sim(3) taking model points `src` (N, 3) onto target points `dst` (N, 3), weighted Umeyama.
+
+    * N >= 3 (not collinear, on either side): weighted least squares; with N >= 5 (or ransac=True)
+      RANSAC over minimal 3-point samples first (ransac_sim3), inliers within `threshold` (target
+      units; default 2.5 x the least-median-of-squares scale of minimal fits, Rousseeuw's
+      1.4826 (1 + 5/(n-3)) sqrt(min median r^2), at least 1e-6 of the target's extent), then
+      weighted Umeyama on the inliers.
+    * distance given, N == 2, dst unused: the pure scale s = distance / |src_1 - src_0| about the
+      origin (R = I, t = 0), which makes that model distance metric.
+    Residuals are reported for every pair. Raises ValueError (with the reason) for degenerate input:
+    fewer than three pairs without a distance, collinear or coincident points, bad weights."""
+    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
+    n = len(src)
+    if not np.isfinite(src).all():
+        raise ValueError("model points must be finite")
+    if distance is not None:
+        if n != 2:
+            raise ValueError(f"a known distance needs exactly two model points, got {n}")
+        if not (math.isfinite(distance) and distance > 0):
+            raise ValueError(f"the distance must be a positive finite number, got {distance}")
+        d = float(np.linalg.norm(src[1] - src[0]))
+        if not d > 0:
+            raise ValueError("the two model points coincide: their distance cannot be scaled")
+        T = Sim3(torch.tensor(distance / d, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+                 torch.zeros(3, dtype=torch.float64))
+        moved = T.apply(torch.from_numpy(src)).numpy()
+        resid = np.array([abs(float(np.linalg.norm(moved[1] - moved[0])) - distance)] * 2)
+        return PointFit(T, resid, np.ones(2, bool), "distance")
+    if dst is None:
+        raise ValueError("target points are needed (or a known distance)")
+    dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
+    if len(dst) != n:
+        raise ValueError(f"{n} model points but {len(dst)} target points")
+    if not np.isfinite(dst).all():
+        raise ValueError("target points must be finite")
+    if n < 3:
+        raise ValueError(f"{n} point pair{'s' if n != 1 else ''}: a similarity transform needs at least three "
+                         "pairs (or two model points and a known distance, for scale only)")
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if len(w) != n or not np.isfinite(w).all() or (w < 0).any():
+        raise ValueError("weights must be one finite, non-negative number per pair")
+    if int((w > 0).sum()) < 3:
+        raise ValueError("at least three pairs need a positive weight")
+    for name, x in (("model", src), ("target", dst)):
+        if _collinear(x[w > 0]):
+            raise ValueError(f"the {name} points are collinear (or coincide): the rotation about their line is "
+                             "undetermined; add a pair off that line")
+    use_ransac = (n >= 5) if ransac is None else bool(ransac)
+    S, D, W = (torch.from_numpy(a) for a in (src, dst, w))
+    T = umeyama(S[w > 0], D[w > 0], W[w > 0])
+    inl = w > 0
+    thr = None
+    method = "umeyama"
+    if use_ransac:
+        if n < 4:
+            raise ValueError("RANSAC needs at least four pairs (three are a minimal sample with no check)")
+        extent = float(np.linalg.norm(dst.max(0) - dst.min(0)))
+        thr = float(threshold) if threshold is not None else max(_lmeds_threshold(src, dst, w, seed), 1e-6 * extent)
+        if not (math.isfinite(thr) and thr > 0):
+            raise ValueError(f"the RANSAC threshold must be a positive distance, got {thr}")
+        model, mask = ransac_sim3(S, D, thr, weights=W, iterations=min(2000, max(50, math.comb(n, 3))), seed=seed,
+                                  min_inliers=3)
+        mask = mask.numpy() & (w > 0)
+        if model is None or mask.sum() < 3 or _collinear(src[mask]) or _collinear(dst[mask]):
+            raise ValueError(f"no three pairs agree within {thr:g} (target units): check the pairs or give "
+                             "--threshold")
+        T = umeyama(S[mask], D[mask], W[mask])
+        inl = mask
+        method = "ransac"
+    resid = (T.apply(S) - D).norm(dim=1).numpy()
+    return PointFit(T, resid, inl, method, thr)
