@@ -19,7 +19,8 @@ reference images renders of the full scene, upper bound = A and B fused with the
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
 same files; each method's transform T is fused as photoreg fuses models that come with cameras
 (visibility fusion, registration/fuse.py) and, as the paper did, by concatenating A and T(B); both
-are evaluated on the held-out images (PSNR, SSIM; LPIPS with --lpips-net/--lpips-lin, else n/a). "+ft": the
+are evaluated on the held-out images (PSNR; SSIM twice: over the valid region, photoreg's convention, and
+zero-padded as INRIA's 3DGS code computes it, "SSIM INRIA"; LPIPS with --lpips-net/--lpips-lin, else n/a). "+ft": the
 visibility-fused model after photoreg's fine-tune (registration/finetune.py, --finetune N iterations)
 on A's and B's training images, started from the method's T and refining it; "rot +ft" its rotation
 error after. The upper bound and the true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
@@ -47,7 +48,7 @@ import photoreg  # noqa: E402,F401  (before torch: OMP_WAIT_POLICY)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from photoreg.eval.metrics import psnr, ssim, transform_errors
+from photoreg.eval.metrics import psnr, ssim, ssim_inria, transform_errors
 from photoreg.geometry.sim3 import Sim3, umeyama
 from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
 from photoreg.registration.fuse import fuse
@@ -311,14 +312,16 @@ LPIPS_METRIC = None  # photoreg.eval.lpips.LPIPS when --lpips-net and --lpips-li
 
 @torch.no_grad()
 def image_metrics(model: GaussianModel, cameras, images) -> dict:
-    ps, ss, lp = [], [], []
+    ps, ss, si, lp = [], [], [], []
     for cam, img in zip(cameras, images):
         out = render(model, cam, backend="numba").rgb
         ps.append(psnr(out, img))
-        ss.append(ssim(out, img))
+        ss.append(ssim(out, img))  # valid region (photoreg's convention)
+        si.append(ssim_inria(out, img))  # zero-padded, as INRIA's 3DGS code and the paper's tables
         if LPIPS_METRIC is not None:
             lp.append(LPIPS_METRIC(out.clamp(0, 1), img))
-    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), **({"lpips": float(np.mean(lp))} if lp else {})}
+    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "ssim_inria": float(np.mean(si)),
+            **({"lpips": float(np.mean(lp))} if lp else {})}
 
 
 def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
@@ -337,7 +340,7 @@ def finetuned_metrics(models, transforms, datasets, iterations, test_cams, test_
 
     res = finetune(models, transforms, datasets, config=FinetuneConfig(iterations=iterations))
     m = image_metrics(res.model, test_cams, test_imgs)
-    out = {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ft_s": res.seconds,
+    out = {"psnr_ft": m["psnr"], "ssim_ft": m["ssim"], "ssim_inria_ft": m["ssim_inria"], "ft_s": res.seconds,
            **({"lpips_ft": m["lpips"]} if "lpips" in m else {})}
     if truth is not None:
         err = transform_errors(res.transforms[-1], truth, models[-1].means, extent)
@@ -504,12 +507,15 @@ def _f(x, fmt):
 
 
 def markdown(rows, infos, machine) -> str:
-    lines = ["| scene | overlap | method | PSNR | SSIM | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | success +ft | rot (deg) | trans (% ext) | scale (%) | "
+    lines = ["SSIM: valid-region mean (photoreg's convention); SSIM INRIA: zero-padded, as INRIA's 3DGS code "
+             "(photoreg/eval/metrics.py ssim).", "",
+             "| scene | overlap | method | PSNR | SSIM | SSIM INRIA | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | success +ft | rot (deg) | trans (% ext) | scale (%) | "
              "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
+            f"{_f(r.get('ssim_inria'), '.3f')} | "
             f"{_f(r['lpips'], '.3f') if isinstance(r.get('lpips'), float) else r.get('lpips', 'n/a')} | "
             f"{_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
             f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | "

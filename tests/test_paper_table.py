@@ -60,4 +60,6 @@ def test_smoke_run(tmp_path, monkeypatch):
         assert ran["photoreg_no_refine"]["lpips"] < ran["icp_identity"]["lpips"]  # the registered fusion looks closer
     for name in ("icp_from_coarse", "icp_identity"):  # run, or say why not (open3d-cpu is optional)
         assert rows[name]["status"] == "ok" or rows[name]["status"].startswith("not available here")
-    assert "| demo | 0.3 | photoreg_no_refine |" in out.with_suffix(".md").read_text()
+    md = out.with_suffix(".md").read_text()
+    assert "| demo | 0.3 | photoreg_no_refine |" in md and "| SSIM | SSIM INRIA |" in md
+    assert 0 < p["ssim_inria"] <= 1 and 0 < p["ssim"] <= 1 and p["ssim_inria"] != p["ssim"]

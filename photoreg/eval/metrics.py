@@ -18,19 +18,37 @@ def psnr(img: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor | None = None)
     return float("inf") if mse == 0 else -10.0 * math.log10(mse)
 
 
-def ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: float = 1.5) -> float:
-    """Mean SSIM (Wang et al. 2004, Gaussian window, per channel) of (H, W, 3) images in [0, 1]."""
+SSIM_CONVENTIONS = ("valid", "inria")
+
+
+def ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: float = 1.5,
+         convention: str = "valid") -> float:
+    """Mean SSIM (Wang et al. 2004, Gaussian window, per channel) of (H, W, 3) images in [0, 1].
+
+    convention "valid": the mean over the pixels whose whole window lies in the image (skimage's
+    default crop; photoreg's tables use it unless they say otherwise). "inria": the 3DGS reference
+    code's metric (gaussian-splatting utils/loss_utils.py ssim): the window statistics with zero padding
+    (conv2d padding = window // 2), averaged over every pixel. Zero padding darkens the borders' means,
+    so the two differ most on small images (at 128 px by about 0.02-0.03); report which one is used."""
+    if convention not in SSIM_CONVENTIONS:
+        raise ValueError(f"SSIM convention must be one of {SSIM_CONVENTIONS}, not {convention!r}")
     x = img.clamp(0, 1).permute(2, 0, 1)[None].double()
     y = ref.clamp(0, 1).permute(2, 0, 1)[None].double()
     g = torch.exp(-((torch.arange(window, dtype=torch.float64) - window // 2) ** 2) / (2 * sigma**2))
     g = (g / g.sum())
     k = (g[:, None] * g[None, :]).expand(3, 1, window, window)
-    blur = lambda z: F.conv2d(z, k, groups=3)  # noqa: E731  (valid region only, as in skimage's default)
+    pad = window // 2 if convention == "inria" else 0
+    blur = lambda z: F.conv2d(z, k, padding=pad, groups=3)  # noqa: E731
     mx, my = blur(x), blur(y)
     sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
     return float(s.mean())
+
+
+def ssim_inria(img: torch.Tensor, ref: torch.Tensor) -> float:
+    """INRIA 3DGS's SSIM (zero-padded 11x11 Gaussian window, sigma 1.5): ``ssim(..., convention="inria")``."""
+    return ssim(img, ref, convention="inria")
 
 
 def transform_errors(estimate: Sim3, truth: Sim3, points: torch.Tensor, extent: float) -> dict:
