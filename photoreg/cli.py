@@ -228,7 +228,9 @@ EXAMPLES: dict[str, str] = {
   photoreg demo --models 4 --layout chain --unrelated 1 -o demo_multi""",
     "align": """photoreg align model.ply --points gcp.csv -o georef.ply
   photoreg align model.ply --points two.csv --distance 12.5 -o metric.ply""",
-    "view": """photoreg view a.ply b.ply --registration out/registration.json -o view.html""",
+    "view": """photoreg view a.ply b.ply --registration out/registration.json -o view.html
+  photoreg view a.ply b.ply --registration out/registration.json --cameras a/cameras.json --cameras b/cameras.json -o view.html
+  photoreg view model.spz -o model.html --max-points 50000""",
 }
 
 
@@ -478,7 +480,9 @@ def _extra_commands():
 
     from .geometry.commands import add_commands as add_align_commands  # align
 
-    cmds = [add_io_commands, add_train_commands, add_align_commands]
+    from .view_commands import add_commands as add_view_commands  # view
+
+    cmds = [add_io_commands, add_train_commands, add_align_commands, add_view_commands]
     try:
         from .registration.commands import add_commands
 
