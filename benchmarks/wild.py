@@ -159,7 +159,8 @@ def build_cases(args) -> list[dict]:
     if "trained" in kinds:
         for scene in args.trained_scenes.split(","):
             for kind in ("shared", "disjoint"):
-                for level in ("moderate", "low"):
+                # disjoint: B's photos minus A's; both levels give the same set (B starts inside A's range)
+                for level in (("moderate", "low") if kind == "shared" else ("moderate",)):
                     for cams in (True, False):
                         cases.append(dict(kind="trained", source=scene, overlap=level, pairing=kind, seed=0,
                                           cameras=cams))
