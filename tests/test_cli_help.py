@@ -79,6 +79,8 @@ def _field_value(f, cls):
         return ("--coarse", "keypoints"), "keypoints"
     if f.name == "scale_stage":
         return ("--scale-stage", "on"), "on"
+    if f.name == "generators":
+        return ("--generators", "features3d,axes"), ("features3d", "axes")
     if f.name == "joint_refine":
         return ("--joint-refine", "gauss-seidel"), "gauss-seidel"
     if isinstance(default, dict):

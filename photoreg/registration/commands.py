@@ -54,6 +54,13 @@ REGISTRATION_HELP = {
     "coarse": "coarse Sim(3): SIFT keypoints on rendered views with rendered depth (no weights), or the "
               "paper's DUSt3R/MASt3R (needs --dust3r-repo and --dust3r-checkpoint)",
     "coarse_options": "extra option of the coarse backend (photoreg/registration/coarse.py), e.g. min_conf=3",
+    "generators": "Sim(3) hypothesis generators, comma-separated, all verified by one render-agreement test: "
+                  "keypoints (SIFT on rendered views), features3d (3D descriptors of the Gaussians, no views), "
+                  "axes (principal axes and extent, for featureless or symmetric models)",
+    "verify_width": "render width of the hypothesis verifier",
+    "verify_views": "viewpoints per hypothesis in the verifier (half the first model's, half the second's moved by it)",
+    "same_surface_tol": "refinement compares only pixels whose two rendered depths agree within this relative "
+                        "tolerance (0: every pixel both render)",
     "top_k": "cross-model view pairs kept from retrieval for the coarse step",
     "n_views": "viewpoints rendered per model when it came without cameras",
     "match_width": "render width in pixels for matching",
@@ -71,6 +78,7 @@ MULTI_HELP = {
     "min_similarity": "three or more models, dinov2: cosine similarity of the best view pair to register it",
     "max_pairs_per_model": "three or more models: register at most this many best-scoring pairs per model "
                            "(none: all promising pairs)",
+    "try_all_pairs_up_to": "with at most this many models every pair is registered, promising or not",
     "optimize": "three or more models: global pose-graph optimisation (off: the spanning tree's poses)",
     "sigmas": "pose graph: expected edge error in translation (fraction of extent), rotation (rad), log-scale",
     "huber": "pose graph: Huber threshold on the whitened edge residual",

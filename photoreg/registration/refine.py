@@ -175,7 +175,7 @@ class _Level:
 def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
            backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
-           same_surface_tol: float = 0.0, progress=None) -> RefineResult:
+           same_surface_tol: float | tuple = 0.0, progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
@@ -186,14 +186,17 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
     difference of rendered depths: images alone barely constrain scale when the cameras are close
     together (scaling about a camera centre leaves its image unchanged); depth does.
     same_surface_tol > 0 keeps, per level, only pixels whose two depths agree within that relative
-    tolerance: the overlap proper, not pixels where the models show different surfaces."""
+    tolerance: the overlap proper, not pixels where the models show different surfaces (a tuple:
+    one tolerance per level, the last repeated)."""
     pivot = torch.as_tensor(pivot, dtype=torch.float64)
     history: list = []
     loss_initial, overlap, iters = None, 0.0, 0
     T_cur = T0.detach()
-    for width in widths:
+    tols = tuple(same_surface_tol) if isinstance(same_surface_tol, (tuple, list)) else (same_surface_tol,)
+    for k, width in enumerate(widths):
+        tol = tols[min(k, len(tols) - 1)]
         level = _Level(model_a, transform_model(model_b.detach(), T_cur), [c.resized(width) for c in cameras],
-                       pivot, extent, backend, near, depth_weight, same_surface_tol)
+                       pivot, extent, backend, near, depth_weight, tol)
         overlap = level.overlap
         if level.n_mask < 50:
             break
