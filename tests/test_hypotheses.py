@@ -162,10 +162,18 @@ def test_axis_seeds_are_proper_and_complete():
     assert any(np.allclose(r, np.eye(3), atol=1e-9) for r in R)
     near = axes.axis_seeds(np.zeros(3), np.array([1.0, 1.0, 1.0]), E, np.zeros(3), np.array([1.0, 1.0, 1.0]), E)
     assert len(near) == 24  # all 6 permutations x 4 signs when the eigenvalues are equal
+    # two close eigenvalues: the in-plane angle is sampled every 30 deg, both ways round the third
+    # axis; a B rotated by 100 deg about that axis then has a seed within 15 deg of the truth
+    from scipy.spatial.transform import Rotation
+    Rt = Rotation.from_rotvec(np.radians(100) * E[:, 2]).as_matrix()  # maps B onto A
+    plane = axes.axis_seeds(np.zeros(3), np.array([5.0, 4.5, 1.0]), E, np.zeros(3), np.array([5.0, 4.5, 1.0]), Rt.T @ E)
+    assert len(plane) == 24 and all(abs(np.linalg.det(s[0].R.numpy()) - 1) < 1e-9 for s in plane)
+    best = min(np.degrees(np.arccos(np.clip((np.trace(s[0].R.numpy() @ Rt.T) - 1) / 2, -1, 1))) for s in plane)
+    assert best <= 15.0 + 1e-6
 
 
-def test_axes_reports_failure_on_random_cloud(room):
-    hyps = axes.principal_axes_hypotheses(room, _random_cloud(4000, 2))
+def test_axes_reports_failure_on_random_cloud(room_pair):
+    hyps = axes.principal_axes_hypotheses(room_pair.a, _random_cloud(3000, 2))
     assert all(h.score < axes.FAILURE_SCORE for h in hyps)
 
 
