@@ -3,7 +3,6 @@ independent oracles: the known transform of eval.pairs.make_pair, a transformed 
 descriptor's invariance, a random cloud for failure, and a second run for determinism."""
 
 import json
-import math
 import os
 import subprocess
 import sys

@@ -1,24 +1,29 @@
 """Sim(3) hypotheses from 3D feature matching on the Gaussians themselves (no viewpoints).
 
-Each model is reduced to a bounded cloud in its OWN length unit (:func:`hypotheses.model_unit`, the
-median largest Gaussian axis), so every radius and threshold below is a number of units and the whole
-front-end is scale-free: the two models may differ in scale by any factor.
+Nothing below depends on a global length scale, so the two models may differ in scale by any factor:
+descriptors live on k-nearest-neighbour neighbourhoods measured in their own radius, and every
+distance threshold is a number of A's units (the median nearest-neighbour spacing of A's cloud).
 
-1. Cloud: voxel subsample (voxel = VOXEL_UNITS units, grown for both models alike when a model would
-   exceed MAX_SUPPORT points), the most opaque Gaussian per voxel; a normal per point (smallest
-   covariance axis, sign-free) and an RGB colour (SH DC).
-2. Descriptor (:func:`describe`) at each keypoint, for each radius in RADII_UNITS: sign-free
-   point-pair-feature histograms (|n_p.n_q|, |n_p.d|, |n_q.d| over the neighbours q, two distance
-   shells), the local covariance shape (eigenvalue ratios, agreement of the PCA normal with n_p), and the
-   neighbourhood's mean and spread of colour. Every entry is invariant under x -> s R x + t (radii scale
-   with the unit) and under flipping any normal.
-3. Matching: mutual nearest neighbours in descriptor space plus each keypoint's best match kept when it
-   passes a ratio test.
-4. RANSAC over Sim(3) with cheap rejection of minimal samples (pairwise distance ratios must agree, the
-   rotation must carry the sampled normals onto each other), scored by correspondences that agree in
-   position and normal.
-5. The best distinct hypotheses are refined by trimmed ICP with scale on the centres and re-scored by
-   their symmetric overlap (:func:`hypotheses.overlap_score`).
+1. Cloud (:func:`hypotheses.model_cloud`): both models subsampled at ONE common random rate (so their
+   point densities stay comparable) to at most MAX_SUPPORT points; per point a sign-free normal (the
+   Gaussian's smallest covariance axis, from quats + log_scales), an RGB colour (SH DC), and the
+   position moved along its normal onto the mean of its 16 nearest neighbours (cuts position noise
+   across the surface, commutes with any similarity).
+2. Descriptor (:func:`describe`) at up to MAX_KEYPOINTS random keypoints, for each k in NEIGHBOURS
+   (16, 64, 256 nearest points): sign-free point-pair-feature histograms (|n_p.n_q| x |n_p.d| in two
+   distance shells, and |n_q.d|, d the unit offset; Hellinger-embedded), the local covariance shape
+   (eigenvalue ratios, agreement of the PCA normal with n_p, centroid offset over the radius) and the
+   neighbourhood's mean and spread of colour, plus the keypoint's own colour. Every entry is invariant
+   under x -> s R x + t and under flipping any normal.
+3. Matching: mutual nearest neighbours in descriptor space (weight 1) plus ratio-test (0.9) survivors
+   in either direction (weight 0.5).
+4. RANSAC with 2-point-plus-normals minimal samples (scale from the separations, rotation from the
+   separation and one normal, checked on the other normal), pre-filtered by sign-free point-pair
+   features, scored preemptively by weighted correspondences agreeing in position (5 units) and normal.
+5. Up to 12 distinct hypotheses are pre-scored with a tolerant overlap score; the best
+   max(max_hypotheses, 4) get a colour-aware symmetric trimmed ICP with scale (8 -> 3 units, pairs
+   searched in (position, RGB) space), the best two a polishing ICP on 4000 points, and all are ranked
+   by their overlap score (:func:`hypotheses.overlap_score`).
 
 Score: ``score`` = the symmetric inlier fraction after refinement (geometric mean of the fractions of
 A's and B's cloud points that have a neighbour in the other cloud within 3 units with a
@@ -38,10 +43,9 @@ import numpy as np
 import torch
 
 from ..geometry.sim3 import Sim3, umeyama
-from .hypotheses import (Cloud, Hypothesis, apply_np, icp_sim3, model_cloud, overlap_score, sim3_distance,
+from .hypotheses import (Cloud, Hypothesis, icp_sim3, model_cloud, overlap_score, sim3_distance,
                          subsample_rate)
 
-VOXEL_UNITS = 2.0  # support subsample voxel, in model units
 MAX_SUPPORT = 20000  # support points per model at most
 MAX_KEYPOINTS = 4000  # descriptor keypoints per model at most
 NEIGHBOURS = (16, 64, 256)  # descriptor neighbourhood sizes (points)
@@ -55,6 +59,8 @@ ICP_POINTS_FAST = 1500  # points per side in the first ICP of every refined hypo
 ICP_POINTS = 4000  # points per side in the polishing ICP of the best POLISHED
 POLISHED = 2
 MIN_REFINED = 4  # hypotheses refined by ICP at least
+DISTINCT_UNITS = 20.0  # RANSAC hypotheses closer than this (RMS over B points, A units) are one
+DUPLICATE_UNITS = 10.0  # refined hypotheses closer than this are one
 ICP_COLOUR_SCALE = 100.0  # ICP pairs by (position / unit, RGB * this): 0.01 of colour weighs 1 unit
 FAILURE_SCORE = 0.03  # below: no alignment (a model against a random cloud scores < 0.01)
 CONFIDENT_SCORE = 0.1  # above: no negative we tried reached it (unrelated or mirrored real objects: <= 0.075)
@@ -266,7 +272,6 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
     rng = np.random.default_rng(seed)
     rate = subsample_rate([model_a, model_b], MAX_SUPPORT)
     ca, cb = model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
-    vu = VOXEL_UNITS
     if len(ca) < 10 or len(cb) < 10:
         return []
     ka = np.sort(rng.choice(len(ca), min(MAX_KEYPOINTS, len(ca)), replace=False))
@@ -284,7 +289,7 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
     ref_pts = cb.points[rng.choice(len(cb), min(500, len(cb)), replace=False)]
     kept: list[tuple[Sim3, float, int]] = []
     for T, sc, ninl in cands:
-        if all(sim3_distance(T, K, ref_pts, ca.unit) > 10 * vu for K, _, _ in kept):
+        if all(sim3_distance(T, K, ref_pts, ca.unit) > DISTINCT_UNITS for K, _, _ in kept):
             kept.append((T, sc, ninl))
         if len(kept) >= max(2 * max_hypotheses, 12):
             break
@@ -318,7 +323,7 @@ def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int
     # drop refined duplicates
     out: list[Hypothesis] = []
     for h in hyps:
-        if all(sim3_distance(h.transform, o.transform, ref_pts, ca.unit) > 5 * vu for o in out):
+        if all(sim3_distance(h.transform, o.transform, ref_pts, ca.unit) > DUPLICATE_UNITS for o in out):
             out.append(h)
     if min_score is not None:
         out = [h for h in out if h.score >= min_score]

@@ -4,10 +4,11 @@ A :class:`Hypothesis` is one candidate transform mapping model B's coordinates i
 with the generator's own score (higher is better; see each generator for its meaning and threshold).
 
 The helpers below work on a :class:`Cloud`: a model's Gaussian centres reduced to a bounded number of
-points (voxel subsample, the most opaque Gaussian per voxel), with a per-point normal (the smallest
-covariance axis: the Gaussian's local axis with the smallest scale, sign-free), an RGB colour (from the
-SH DC term) and the model's own length unit (:func:`model_unit`), so that everything downstream is
-expressed in units of the model itself and does not depend on the unknown relative scale.
+points (a random subset at a rate shared by both models, :func:`subsample_rate`), with a per-point
+normal (the Gaussian's local axis with the smallest scale, sign-free), an RGB colour (from the SH DC
+term), positions smoothed along the normals, and the cloud's own length unit (median nearest-neighbour
+spacing), so that everything downstream is expressed in units of the model itself and does not depend
+on the unknown relative scale.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from ..geometry.rotation import quat_to_matrix
-from ..geometry.sim3 import Sim3, umeyama
+from ..geometry.sim3 import Sim3
 
 C0 = 0.28209479177387814  # degree-0 SH constant: colour = C0 * dc + 0.5
 
@@ -49,35 +50,12 @@ def _finite_rows(model) -> np.ndarray:
     return ok.cpu().numpy()
 
 
-def model_unit(model) -> float:
-    """The model's own length unit: the median over its Gaussians of the largest axis (std-dev).
-
-    Scale-covariant (x -> s x multiplies it by s), independent of how much of the scene a model holds
-    (partial overlap) and of its Gaussian count at a given density. Falls back to the median
-    nearest-neighbour spacing of the centres when the scales are unusable."""
-    ok = _finite_rows(model)
-    ls = model.log_scales.detach().double()[torch.from_numpy(ok)]
-    if len(ls):
-        u = float(torch.exp(ls.max(dim=1).values).median())
-        if math.isfinite(u) and u > 0:
-            return u
-    p = model.means.detach().double().numpy()[ok]
-    if len(p) < 2:
-        return 1.0
-    if len(p) > 20000:
-        p = p[np.random.default_rng(0).choice(len(p), 20000, replace=False)]
-    d, _ = cKDTree(p).query(p, k=2)
-    u = float(np.median(d[:, 1]))
-    return u if u > 0 else 1.0
-
-
 @dataclass
 class Cloud:
     points: np.ndarray  # (N, 3) float64, in the model's own coordinates
     normals: np.ndarray  # (N, 3) unit, sign-free
     colours: np.ndarray  # (N, 3) RGB from the SH DC term
-    unit: float  # the model's length unit (model_unit)
-    voxel: float  # voxel size used for the subsample (model coordinates)
+    unit: float  # the cloud's length unit: median nearest-neighbour spacing (scale-covariant)
     n_model: int  # Gaussians in the model
     _tree: cKDTree | None = None
 
@@ -89,24 +67,6 @@ class Cloud:
 
     def __len__(self) -> int:
         return len(self.points)
-
-
-def _voxel_pick(points: np.ndarray, priority: np.ndarray, voxel: float) -> np.ndarray:
-    """Index of the highest-priority point in each occupied voxel (deterministic, sorted)."""
-    key = np.floor((points - points.min(0)) / voxel).astype(np.int64)
-    key -= key.min(0)
-    dims = key.max(0) + 1
-    lin = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
-    order = np.lexsort((-priority, lin))  # by voxel, then priority descending
-    lin_sorted = lin[order]
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = lin_sorted[1:] != lin_sorted[:-1]
-    return np.sort(order[first])
-
-
-def voxel_count(points: np.ndarray, voxel: float) -> int:
-    key = np.floor((points - points.min(0)) / voxel).astype(np.int64)
-    return len(np.unique(key, axis=0))
 
 
 def _nn_spacing(p: np.ndarray) -> float:
@@ -145,7 +105,7 @@ def model_cloud(model, *, rate: float = 1.0, seed: int = 0, smooth_k: int = 16) 
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
     if smooth_k and len(p) > smooth_k:
         p = smooth_along_normals(p, n, smooth_k)
-    return Cloud(p, n, rgb, _nn_spacing(p), 0.0, len(model))
+    return Cloud(p, n, rgb, _nn_spacing(p), len(model))
 
 
 def smooth_along_normals(p: np.ndarray, n: np.ndarray, k: int) -> np.ndarray:
