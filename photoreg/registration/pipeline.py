@@ -47,7 +47,7 @@ class RegistrationConfig:
     refine_iters: int = 10
     refine_views: int = 10
     depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
-    same_surface_tol: float = 0.05  # refinement compares pixels whose two depths agree within this (0: all)
+    same_surface_tol: tuple = (0.03, 0.015, 0.01)  # per refinement level: compare pixels whose depths agree within this (0: all)
     min_confidence: float = 0.5
     max_gaussians: int = 1_000_000  # larger models are estimated on their most visible Gaussians (0: all)
     backend: str = "auto"
