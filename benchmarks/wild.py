@@ -317,11 +317,15 @@ def main(argv=None):
     ap.add_argument("--out", default=str(HERE / "results" / "wild"))
     ap.add_argument("--fresh", action="store_true", help="rerun finished cases")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--merge", nargs="*", default=[], metavar="JSON",
+                    help="add the rows of these result files (runs split across processes) before reporting")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     path = out.with_suffix(".json")
     done = {} if args.fresh or not path.is_file() else {r["id"]: r for r in json.loads(path.read_text())["rows"]}
+    for extra in args.merge:
+        done.update({r["id"]: r for r in json.loads(Path(extra).read_text())["rows"]})
     machine = machine_line()
     if not args.report_only:
         cases = [c for c in build_cases(args) if args.split in ("all", c["split"])]
@@ -343,6 +347,10 @@ def main(argv=None):
             tmp.write_text(json.dumps({"machine": machine, "rows": list(done.values())}, indent=1, default=float))
             os.replace(tmp, path)
     rows = list(done.values())
+    if args.merge:
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
+        os.replace(tmp, path)
     md = markdown(rows, machine)
     out.with_suffix(".md").write_text(md)
     print(md)

@@ -111,3 +111,23 @@ def test_the_verifier_is_invariant_to_the_frames_of_both_models(demo_pair):
                    [G.apply_to_camera(c) for c in d["cams_a"]], d["cams_b"])
     assert abs(moved.score - base.score) < 0.02 and base.score > 0.1
     assert ext > 0
+
+
+def test_known_point_pairs_are_one_more_hypothesis(demo_pair):
+    """register(points=...) with no other generator: the fit of noisy pairs is verified and refined,
+    and lands on the truth within the pairs' noise (0.1 % of the extent, 30 pairs: ~0.02 % expected)."""
+    from photoreg.eval.metrics import transform_errors
+    from photoreg.registration.pipeline import RegistrationConfig, register
+
+    d = demo_pair
+    ext = float(d["meta"]["extent"])
+    g = torch.Generator().manual_seed(0)
+    src = d["model_b"].means.double()[torch.randperm(len(d["model_b"]), generator=g)[:30]]
+    dst = d["truth"].apply(src) + 1e-3 * ext * torch.randn(30, 3, generator=g, dtype=torch.float64)
+    cfg = RegistrationConfig(generators=(), refine=False, progress=False)
+    r = register(d["model_a"], d["model_b"], d["cams_a"], d["cams_b"], config=cfg,
+                 points=(src.numpy(), dst.numpy(), None))
+    assert [h["source"] for h in r.stages["hypotheses"]] == ["points"]
+    e = transform_errors(r.transform, d["truth"], d["model_b"].means, ext)
+    assert e["rotation_deg"] < 0.1 and e["translation_frac"] < 1e-3 and e["scale_rel"] < 1e-3, e
+    assert r.success, r.reason

@@ -183,10 +183,19 @@ def cmd_register(args) -> int:
     a, b, checks, notes = load_for_registration(args.models)
     cams_a = read_cameras(args.cameras_a) if args.cameras_a else None
     cams_b = read_cameras(args.cameras_b) if args.cameras_b else None
+    points = None
+    if getattr(args, "points", None):
+        from ..geometry.commands import read_point_pairs
+
+        src, dst, w = read_point_pairs(args.points)
+        if dst is None or len(src) < 3:
+            raise InputError(args.points, "register --points needs three or more pairs x,y,z (second model) -> "
+                                          "X,Y,Z (first model)")
+        points = (src, dst, w)
     mode = fusion_mode(args.fuse, (cams_a, cams_b))
     if mode == "visibility" and not (cams_a and cams_b):
         raise InputError(None, "--fuse visibility needs --cameras-a and --cameras-b (the cameras each model was built from)")
-    result = register(a, b, cams_a, cams_b, config=config)
+    result = register(a, b, cams_a, cams_b, config=config, points=points)
     doc = registration_json([Path(p).name for p in args.models], result)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
     for entry, check in zip(doc["models"], checks):
@@ -448,6 +457,10 @@ def add_commands(sub) -> None:
     s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP, "
                                        "LLFF poses_bounds.npy)")
     s.add_argument("--cameras-b", help="cameras of the second model")
+    s.add_argument("--points", metavar="FILE.csv",
+                   help="known point pairs, a point of the second model -> the same point in the first "
+                        "(x,y,z,X,Y,Z[,weight] per line, as `photoreg align` reads): one more hypothesis, "
+                        "verified like the others (two models only)")
     s.add_argument("--fuse", choices=["auto", "visibility", "concat", "resolve"], default="auto",
                    help="visibility: drop the Gaussians the other model's cameras contradict (needs both models' "
                         "cameras; the default when they are given); concat: stack both models (the default "

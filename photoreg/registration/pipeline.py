@@ -213,12 +213,16 @@ def confidence_from(evidence: dict) -> tuple[float, str]:
 
 def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Camera] | None = None,
              cameras_b: list[Camera] | None = None, config: RegistrationConfig | None = None, *,
-             precomputed: dict | None = None) -> RegistrationResult:
+             precomputed: dict | None = None, points=None) -> RegistrationResult:
     """Find the Sim(3) that maps model_b into model_a's frame.
 
     precomputed (for registering many models, multi.py): {"cams_a", "views_a", "cams_b", "views_b"}
     rendered as this function would (see prepare_views), and optionally "pairs" (rank_pairs' output
-    with this config), so views and features are computed once per model, not once per pair."""
+    with this config), so views and features are computed once per model, not once per pair.
+
+    points: (src_b (N, 3), dst_a (N, 3), weights (N,) or None), known pairs of the same point in B and
+    in A (N >= 3): fitted (geometry.sim3.fit_sim3_points) into one more hypothesis, which the verifier
+    ranks like every other."""
     from .coarse import estimate_coarse
     from .retrieval import rank_pairs
 
@@ -285,6 +289,13 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         hypotheses += found
         timings[f"hypotheses_{name}"] = time.perf_counter() - t0
 
+    if points is not None:
+        from ..geometry.sim3 import fit_sim3_points
+
+        fit = fit_sim3_points(np.asarray(points[0]), np.asarray(points[1]),
+                              None if len(points) < 3 or points[2] is None else np.asarray(points[2]))
+        hypotheses.append(Hypothesis(fit.transform, "points", float(fit.inliers.sum()),
+                                     {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
     ranked, margin = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
