@@ -145,7 +145,12 @@ def _config(args):
         cfg.retrieval_options["model"] = args.dinov2_model
     if dust3r:
         cfg.coarse_options = {**cfg.coarse_options, **dust3r}
-    for name in ("top_k", "n_views", "match_width", "refine_iters", "refine_views"):
+    from .pipeline import GENERATORS
+
+    unknown = [g for g in cfg.generators if g not in GENERATORS]
+    if unknown:
+        raise InputError(None, f"--generators: unknown {', '.join(unknown)} (choose from {', '.join(GENERATORS)})")
+    for name in ("top_k", "n_views", "match_width", "refine_iters", "refine_views", "verify_width", "verify_views"):
         if getattr(cfg, name) < 1:
             raise InputError(None, f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
     if any(w < 8 for w in cfg.refine_widths):
