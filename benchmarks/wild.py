@@ -288,6 +288,19 @@ def generators(rows):
     return lines
 
 
+def rescore(rows):
+    """Confidence and success from each row's stored evidence with the current confidence terms
+    (pipeline.confidence_from: the transform does not depend on them, so this equals a rerun)."""
+    from photoreg.registration.pipeline import RegistrationConfig, confidence_from
+
+    thr = RegistrationConfig().min_confidence
+    for r in rows:
+        if r.get("evidence") and "verify_final" in r["evidence"]:
+            r["confidence"], weakest = confidence_from(r["evidence"])
+            r["reported_success"] = r["confidence"] >= thr
+            r["reason"] = "ok" if r["reported_success"] else f"low confidence {r['confidence']:.2f} ({weakest})"
+
+
 def markdown(rows, machine) -> str:
     out = ["# Registration on real trained models (benchmarks/wild.py)", "",
            f"Machine: {machine}. Cases: {len(rows)}. Success: reported success and within 2 deg / 2 % / 2 % of "
@@ -347,6 +360,7 @@ def main(argv=None):
             tmp.write_text(json.dumps({"machine": machine, "rows": list(done.values())}, indent=1, default=float))
             os.replace(tmp, path)
     rows = list(done.values())
+    rescore(rows)
     if args.merge:
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))

@@ -191,7 +191,9 @@ CONFIDENCE_TERMS = {
     # share of the pixels either model renders where A and T(B) show the same surface (verify.py)
     "agreement": lambda e: (e.get("verify_final", 0.0) - 0.02) / 0.10,
     # how much better the best answer verifies than the best different one
-    "margin": lambda e: (e.get("verify_margin", 0.0) - 0.01) / 0.05,
+    # (a part against its own mirror image verified at 0.087, as well as true pairs, but with a margin
+    # of 0.015; true pairs at overlap >= 0.3 had 0.03-0.11: tune split of wild.py)
+    "margin": lambda e: (e.get("verify_margin", 0.0) - 0.015) / 0.04,
     "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
     "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
     # refinement stayed near the verified hypothesis (a wrong start wanders off)
