@@ -648,7 +648,7 @@ def stub_register(monkeypatch):
 
     monkeypatch.setattr(pipeline, "RegistrationConfig", SmallConfig)
 
-    def fake(a, b, cams_a=None, cams_b=None, config=None):
+    def fake(a, b, cams_a=None, cams_b=None, config=None, **kw):
         state["calls"] += 1
         for m in (a, b):
             ok = (len(m) >= MIN_GAUSSIANS and bool(m.finite_mask().all())
@@ -657,7 +657,7 @@ def stub_register(monkeypatch):
                 state["bad_inputs"].append(repr(m))
         if state["full"]:
             state["full_calls"] += 1
-            return real(a, b, cams_a, cams_b, config=config)
+            return real(a, b, cams_a, cams_b, config=config, **kw)
         return pipeline.RegistrationResult(None, False, 0.0, "stub: not registered", {}, {})
 
     monkeypatch.setattr(pipeline, "register", fake)

@@ -59,7 +59,7 @@ def stub(monkeypatch):
 
     state = {"success": True, "seen": []}
 
-    def fake(a, b, cams_a=None, cams_b=None, config=None):
+    def fake(a, b, cams_a=None, cams_b=None, config=None, **kw):
         state["seen"].append((a, b))
         ok = state["success"]
         return pipeline.RegistrationResult(TRUTH, ok, 0.9 if ok else 0.1, "ok" if ok else "stub failure",
