@@ -82,3 +82,30 @@ def test_pixel_mask_computes_the_same_pixels_and_skips_the_rest():
     for full, part in ((d_rgb, d_rgb_m), (d_dacc, d_dacc_m), (d_alpha, d_alpha_m)):
         np.testing.assert_array_equal(full[:, mask], part[:, mask])
     assert np.all(alpha_m[~mask] == 0) and np.all(d_rgb_m[:, ~mask] == 0)
+
+
+def test_pose_tangent_projection_matches_separate_projections():
+    """project_pose_tangents (one pass, all poses) against project_covariances at each pose."""
+    from photoreg.geometry.rotation import rotvec_to_matrix
+    from photoreg.rendering.projection import _project_covariances_torch, covariances, project_pose_tangents
+
+    g = torch.Generator().manual_seed(7)
+    n = 300
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64) + torch.tensor([0.0, 0.0, 6.0], dtype=torch.float64)
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    cov = covariances(quats, 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64) - 2.0)
+    sh = 0.3 * torch.randn(n, 16, 3, generator=g, dtype=torch.float64)
+    intr = (120.0, 110.0, 64.0, 48.0, 128, 96)
+    Rs = torch.stack([rotvec_to_matrix(0.05 * torch.randn(3, generator=g, dtype=torch.float64)) for _ in range(4)])
+    ts = 0.1 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+    zs = torch.tensor([1.0, 1.3, 0.8, 1.1], dtype=torch.float64)
+    h = 1e-3
+    base, tang = project_pose_tangents(means.numpy(), cov.numpy(), sh.numpy(), Rs.numpy(), ts.numpy(), zs.numpy(),
+                                       intr, near=0.01, step=h)
+    ref = [_project_covariances_torch(means, cov, sh, Rs[q], ts[q], intr, near=0.01) for q in range(4)]
+    for ours, theirs in zip(base, ref[0]):
+        np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-10, atol=1e-10)  # zs[0] = 1
+    for q in range(1, 4):
+        for k, (m_q, m_0) in enumerate(zip(ref[q][:4], ref[0][:4])):
+            want = (m_q.numpy() * (zs[q].item() if k == 3 else 1.0) - m_0.numpy() * (zs[0].item() if k == 3 else 1.0)) / h
+            np.testing.assert_allclose(tang[k][q - 1], want, rtol=1e-6, atol=1e-6)

@@ -36,7 +36,7 @@ class RegistrationConfig:
     match_width: int = 256  # render width for matching
     scale_stage: str = "check"  # "check": report only; "on": replace the coarse scale; "off"
     refine: bool = True
-    refine_widths: tuple = (64, 128, 256)
+    refine_widths: tuple = (64, 256)  # coarse to fine (the 128 level bought nothing measurable: benchmarks/speed.py)
     refine_iters: int = 10
     refine_views: int = 10
     depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)

@@ -21,8 +21,8 @@ from ..geometry.transform import transform_model
 from ..model import GaussianModel
 from ..rendering import render
 from ..geometry.rotation import rotvec_to_matrix
-from ..rendering.jvp import composite_jvp
-from ..rendering.projection import covariances, frustum_cull, intrinsics_of, project_covariances
+from ..rendering.jvp import composite_jvp_at
+from ..rendering.projection import covariances, frustum_cull, intrinsics_of, project_pose_tangents
 
 
 @dataclass
@@ -64,24 +64,92 @@ def _relevant(model: GaussianModel, cameras: list[Camera], near: float) -> Gauss
 _FD_STEP = 1e-6
 
 
-class _Level:
-    """One resolution level: A's target images, B (already moved by the current estimate), masks."""
+def _rotvec_np(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula in float64 numpy (as geometry.rotation.rotvec_to_matrix)."""
+    th2 = float(w @ w)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th2 < 1e-8:
+        a, b = 1 - th2 / 6, 0.5 - th2 / 24
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, 2.0 * math.sin(0.5 * th) ** 2 / th2
+    return np.eye(3) + a * K + b * (K @ K)
 
-    def __init__(self, model_a, model_b, cameras, pivot, extent, backend, near, depth_weight):
+
+def _poses_np(thetas: np.ndarray, pivot: np.ndarray, extent: float, cam_R: np.ndarray, cam_t: np.ndarray,
+              base=None):
+    """_pose_seeing(delta_sim3(theta) @ base, camera) for each row of thetas, in numpy: (Rs, ts,
+    scales); base = (s, R, t) of a similarity applied first (None: the identity)."""
+    sb, Rb, tb = base if base is not None else (1.0, np.eye(3), np.zeros(3))
+    Rs, ts, ss = [], [], []
+    for th in thetas:
+        sd = math.exp(th[0])
+        Rd = _rotvec_np(th[1:4])
+        td = pivot - sd * (Rd @ pivot) + extent * th[4:7]
+        sc, Rc, tc = sd * sb, Rd @ Rb, sd * (Rd @ tb) + td
+        Rs.append(cam_R @ Rc)
+        ts.append((cam_t + cam_R @ tc) / sc)
+        ss.append(sc)
+    return np.stack(Rs), np.stack(ts), np.array(ss)
+
+
+def _texture(rgb: np.ndarray) -> np.ndarray:
+    """Gradient magnitude of the grey image (central differences): where colour carries pose information."""
+    g = rgb.mean(-1)
+    gy, gx = np.gradient(g)
+    return np.hypot(gx, gy)
+
+
+def _sample_pixels(mask: np.ndarray, score: np.ndarray, n_max: int | None, seed: int) -> np.ndarray:
+    """Flat indices of at most n_max pixels of `mask`, drawn without replacement with probability
+    ~ texture score (plus a floor of a tenth of the mean, so flat regions still carry depth), sorted."""
+    cand = np.flatnonzero(mask)
+    if n_max is None or cand.size <= n_max:
+        return cand
+    w = score.reshape(-1)[cand]
+    w = w + 0.1 * max(float(w.mean()), 1e-12)
+    rng = np.random.default_rng(seed)
+    # weighted sampling without replacement: the n_max smallest of Exp(1) / w (Efraimidis-Spirakis)
+    keys = rng.exponential(size=cand.size) / w
+    return np.sort(cand[np.argpartition(keys, n_max)[:n_max]])
+
+
+class _Level:
+    """One resolution level: A's target images, B (already moved by the current estimate), masks.
+
+    max_pixels (per view): the residual is taken at a texture-weighted sample of at most this many
+    of the pixels both models render (None: all of them); the Jacobian's cost is per pixel."""
+
+    def __init__(self, model_a, model_b, cameras, pivot, extent, backend, near, depth_weight,
+                 max_pixels: int | None = None, seed: int = 0, base: Sim3 | None = None, shared: dict | None = None):
+        """base: model_b is seen moved by this similarity (folded into the cameras; None: as it is).
+        shared: a dict reused across levels with the same cameras at other widths (the Gaussians
+        each camera sees do not depend on the width)."""
         self.cams, self.pivot, self.extent, self.backend, self.near = cameras, pivot, extent, backend, near
+        self.pivot_np = torch.as_tensor(pivot, dtype=torch.float64).numpy()
         self.depth_weight = depth_weight
-        a_sub = _relevant(model_a, cameras, near)
-        b = model_b.detach().to(dtype=torch.float64)
-        # per camera, once per level: the Gaussians of B it can see with a wide margin (the camera
-        # moves little within a level), with their covariances; every iteration reuses them
-        self.views = []
-        for cam in cameras:
-            sub = b.subset(frustum_cull(b.means, cam, near, margin=0.3))
-            self.views.append((sub, covariances(sub.quats, sub.log_scales), torch.sigmoid(sub.opacity_logits)))
+        self.base = None if base is None else (float(base.scale), base.R.detach().double().numpy(),
+                                               base.t.detach().double().numpy())
+        shared = {} if shared is None else shared
+        if "a_sub" not in shared:
+            shared["a_sub"] = _relevant(model_a, cameras, near)
+            b = model_b.detach().to(dtype=torch.float64)
+            # per camera: the Gaussians of B it can see with a wide margin (the camera moves little
+            # during refinement), with their covariances; every iteration reuses them
+            views, views_np = [], []
+            for cam in cameras:
+                sub = b.subset(frustum_cull(b.means, self.camera_at(np.zeros(7), cam), near, margin=0.3))
+                cov = covariances(sub.quats, sub.log_scales)
+                opac = torch.sigmoid(sub.opacity_logits)
+                views.append((sub, cov, opac))
+                views_np.append(tuple(np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
+                                      for x in (sub.means, cov, sub.sh, opac)))
+            shared["views"], shared["views_np"] = views, views_np
+        a_sub, self.views, self.views_np = shared["a_sub"], shared["views"], shared["views_np"]
         with torch.no_grad():
             self.targets = [render(a_sub, c, backend=backend, near=near) for c in cameras]
         self.target_np = [(t.rgb.numpy(), t.depth.numpy()) for t in self.targets]
-        out = self.render_all(np.zeros(7))
+        out = self.render_full(np.zeros(7))
         alpha = [o[2] for o in out]
         self.masks = [((t.alpha > 0.5) & (torch.as_tensor(ab) > 0.5)).numpy() for t, ab in zip(self.targets, alpha)]
         # depth is compared only where both surfaces are solid, so expected depth is well defined
@@ -90,78 +158,105 @@ class _Level:
         union = sum(int(((t.alpha > 0.5) | (torch.as_tensor(ab) > 0.5)).sum()) for t, ab in zip(self.targets, alpha))
         self.overlap = self.n_mask / max(union, 1)
         self.out0 = out
+        self.loss0 = self.loss_full(out)
+        # the pixels the residual is taken at: compact targets and a pixel -> row map per view
+        self.samples = []
+        for v, (cam, m, dm, (t_rgb, t_dep), o) in enumerate(zip(cameras, self.masks, self.dmasks, self.target_np, out)):
+            score = np.maximum(_texture(t_rgb), _texture(o[0]))
+            sel = _sample_pixels(m, score, max_pixels, seed + 7919 * v)
+            index = np.full(cam.height * cam.width, -1, np.int64)
+            index[sel] = np.arange(sel.size)
+            d_sel = dm.reshape(-1)[sel]
+            self.samples.append({"index": index.reshape(cam.height, cam.width), "n": int(sel.size),
+                                 "rgb": t_rgb.reshape(-1, 3)[sel], "dmask": d_sel,
+                                 "depth": t_dep.reshape(-1)[sel][d_sel]})
+        self.n_samples = int(sum(s["n"] for s in self.samples))
+
+    def _poses(self, thetas, cam):
+        return _poses_np(np.atleast_2d(np.asarray(thetas, dtype=np.float64)), self.pivot_np, self.extent,
+                         cam.R.double().numpy(), cam.t.double().numpy(), self.base)
 
     def camera_at(self, theta, cam):
-        R, t = _pose_seeing(delta_sim3(theta, self.pivot, self.extent), cam)
-        return replace(cam, R=R.detach(), t=t.detach())
+        Rs, ts, _ = self._poses(theta, cam)
+        return replace(cam, R=torch.from_numpy(Rs[0]).to(cam.R.dtype), t=torch.from_numpy(ts[0]).to(cam.t.dtype))
 
-    def render_all(self, theta):
-        """(rgb, depth in A's units, alpha) of B at every camera, moved by delta(theta)."""
+    def render_full(self, theta):
+        """(rgb, depth in A's units, alpha) images of B at every camera, moved by delta(theta) (o base)."""
         out = []
-        s = math.exp(float(theta[0]))
         with torch.no_grad():
             for cam, (sub, _, _) in zip(self.cams, self.views):
+                s = float(self._poses(theta, cam)[2][0])
                 r = render(sub, self.camera_at(theta, cam), backend=self.backend, near=self.near)
                 out.append((r.rgb.numpy(), r.depth.numpy() * s, r.alpha.numpy()))
         return out
 
-    def _residual_view(self, rgb, depth, tgt, mask, dmask):
-        t_rgb, t_depth = tgt
-        r = [(rgb - t_rgb)[mask].reshape(-1)]
+    def _project(self, v, theta, tangents: bool):
+        cam = self.cams[v]
+        th = np.asarray(theta, dtype=np.float64)
+        thetas = [th]
+        if tangents:
+            for k in range(7):
+                e = th.copy()
+                e[k] += _FD_STEP
+                thetas.append(e)
+        Rs, ts, ss = self._poses(np.stack(thetas), cam)
+        means, cov, sh, _ = self.views_np[v]
+        # tangents of the projected Gaussians by forward differences in float64, all 7 in one pass
+        # over the Gaussians: the projection is smooth (footprints and thresholds live in the
+        # compositor) and the step's truncation error is ~1e-6 relative
+        return project_pose_tangents(means, cov, sh, Rs, ts, ss, intrinsics_of(cam), near=self.near, step=_FD_STEP)
+
+    def _composite(self, v, theta, tangents: bool):
+        cam, smp = self.cams[v], self.samples[v]
+        (m2, con, col, z, radii), tang = self._project(v, theta, tangents)
+        if not tangents:
+            n = m2.shape[0]
+            tang = (np.empty((0, n, 2)), np.empty((0, n, 3)), np.empty((0, n, 3)), np.empty((0, n)))
+        return composite_jvp_at(m2, con, col, self.views_np[v][3], z, radii, cam.width, cam.height, *tang,
+                                smp["index"], n_pixels=smp["n"])
+
+    def render_all(self, theta):
+        """(rgb (n, 3), depth in A's units (n,), alpha (n,)) of B at each view's sampled pixels."""
+        out = []
+        for v in range(len(self.cams)):
+            (rgb, dacc, alpha), _ = self._composite(v, theta, False)
+            out.append((rgb, np.where(alpha > 1e-6, dacc / np.maximum(alpha, 1e-6), 0.0), alpha))
+        return out
+
+    def _residual_view(self, rgb, depth, smp):
+        r = [(rgb - smp["rgb"]).reshape(-1)]
         if self.depth_weight > 0:
-            da = t_depth[dmask]
-            r.append(self.depth_weight * (depth[dmask] / da - 1.0))
+            r.append(self.depth_weight * (depth[smp["dmask"]] / smp["depth"] - 1.0))
         return np.concatenate(r)
 
     def residual(self, out) -> np.ndarray:
-        return np.concatenate([self._residual_view(rgb, dep, t, m, dm) for (rgb, dep, _), t, m, dm
-                               in zip(out, self.target_np, self.masks, self.dmasks)])
+        return np.concatenate([self._residual_view(rgb, dep, s) for (rgb, dep, _), s in zip(out, self.samples)])
 
     def loss(self, out) -> float:
-        """Mean absolute colour residual over the overlap (the reported photometric loss)."""
+        """Mean absolute colour residual at the sampled pixels."""
+        return float(np.concatenate([np.abs(rgb - s["rgb"]).reshape(-1) for (rgb, _, _), s in zip(out, self.samples)]).mean())
+
+    def loss_full(self, out_full) -> float:
+        """Mean absolute colour residual over the whole overlap (the reported photometric loss)."""
         return float(np.concatenate([np.abs(rgb - t_rgb)[m].reshape(-1)
-                                     for (rgb, _, _), (t_rgb, _), m in zip(out, self.target_np, self.masks)]).mean())
+                                     for (rgb, _, _), (t_rgb, _), m in zip(out_full, self.target_np, self.masks)]).mean())
 
     def objective(self, out) -> float:
         return float(np.abs(self.residual(out)).sum())
 
     def linearize(self, theta):
-        """Residuals over the masks and their exact Jacobian (forward-mode through the compositor)."""
-        th = torch.as_tensor(theta, dtype=torch.float64)
+        """Residuals at the sampled pixels and their Jacobian (forward mode through the compositor)."""
         res, jac = [], []
-        for cam, (sub, cov, opac), tgt, mask, dmask in zip(self.cams, self.views, self.target_np, self.masks,
-                                                           self.dmasks):
-            idx = frustum_cull(sub.means, self.camera_at(theta, cam), self.near)
-            means, cov, sh, opac = sub.means[idx], cov[idx], sub.sh[idx], opac[idx]
-
-            def project_at(x):
-                R, t = _pose_seeing(delta_sim3(x, self.pivot, self.extent), cam)
-                m2, con, col, z, radii = project_covariances(means, cov, sh, R, t, intrinsics_of(cam), near=self.near)
-                return m2.numpy(), con.numpy(), col.numpy(), (z * torch.exp(x[0])).numpy(), radii.numpy()
-
-            with torch.no_grad():
-                base = project_at(th)
-                # tangents of the projected Gaussians by forward differences in float64: the projection
-                # is smooth (footprints and thresholds live in the compositor), the step's truncation
-                # error is ~1e-6 relative, and 7 projections cost far less than forward-mode autodiff
-                tangents = [np.empty((7,) + b.shape) for b in base[:4]]
-                for k in range(7):
-                    e = torch.zeros(7, dtype=torch.float64)
-                    e[k] = _FD_STEP
-                    plus = project_at(th + e)
-                    for q in range(4):
-                        np.subtract(plus[q], base[q], out=tangents[q][k])
-                        tangents[q][k] /= _FD_STEP
-            m2, con, col, z, radii = base
-            (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = composite_jvp(
-                m2, con, col, opac.numpy(), z, radii, cam.width, cam.height, *tangents, pixel_mask=mask)
+        for v, smp in enumerate(self.samples):
+            (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = self._composite(v, theta, True)
             safe = np.maximum(alpha, 1e-6)
-            depth = dacc / safe
-            res.append(self._residual_view(rgb, depth, tgt, mask, dmask))
-            jac_view = [np.moveaxis(d_rgb, 0, -1)[mask].reshape(-1, 7)]
+            depth = np.where(alpha > 1e-6, dacc / safe, 0.0)
+            res.append(self._residual_view(rgb, depth, smp))
+            jac_view = [np.ascontiguousarray(np.swapaxes(d_rgb, 1, 2)).reshape(-1, 7)]
             if self.depth_weight > 0:
-                d_depth = (d_dacc - depth[None] * d_alpha) / safe[None]  # (7, H, W)
-                jac_view.append(self.depth_weight * np.moveaxis(d_depth, 0, -1)[dmask] / tgt[1][dmask][:, None])
+                dm = smp["dmask"]
+                d_depth = (d_dacc[dm] - depth[dm, None] * d_alpha[dm]) / safe[dm, None]  # (n_d, 7)
+                jac_view.append(self.depth_weight * d_depth / smp["depth"][:, None])
             jac.append(np.concatenate(jac_view))
         return np.concatenate(res), np.concatenate(jac)
 
@@ -169,7 +264,7 @@ class _Level:
 def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
            backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
-           progress=None) -> RefineResult:
+           max_pixels: int | None = 2048, coarse_iters: int = 4, progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
@@ -178,23 +273,34 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
     `extent`: 5e-5 is 0.003 deg, below what the renders resolve).
     The residual is the colour difference plus, with weight `depth_weight`, the relative
     difference of rendered depths: images alone barely constrain scale when the cameras are close
-    together (scaling about a camera centre leaves its image unchanged); depth does."""
+    together (scaling about a camera centre leaves its image unchanged); depth does.
+    Each view's residual is taken at up to `max_pixels` pixels of the overlap, sampled where the
+    image has texture (None: every pixel); the losses reported are over the whole overlap.
+    Levels before the last run at most `coarse_iters` iterations: they only bring the estimate
+    close (the finest level decides the result; the slow linear tail of IRLS is spent there)."""
     pivot = torch.as_tensor(pivot, dtype=torch.float64)
     history: list = []
     loss_initial, overlap, iters = None, 0.0, 0
     T_cur = T0.detach()
-    for width in widths:
-        level = _Level(model_a, transform_model(model_b.detach(), T_cur), [c.resized(width) for c in cameras],
-                       pivot, extent, backend, near, depth_weight)
+    level = theta = None
+    shared: dict = {}
+    b64 = model_b.detach().to(dtype=torch.float64)
+    for li, width in enumerate(widths):
+        # B stays in its own frame: the current estimate is folded into the cameras
+        level = _Level(model_a, b64, [c.resized(width) for c in cameras], pivot, extent, backend, near,
+                       depth_weight, max_pixels=max_pixels, base=T_cur, shared=shared)
         overlap = level.overlap
         if level.n_mask < 50:
+            level = None
             break
         theta = np.zeros(7)
-        objective, loss = level.objective(level.out0), level.loss(level.out0)
-        loss_initial = loss if loss_initial is None else loss_initial
+        out0 = level.render_all(theta)
+        objective, loss = level.objective(out0), level.loss(out0)
+        loss_initial = level.loss0 if loss_initial is None else loss_initial
         history.append((width, 0, loss))
         lam = 1e-4
-        for it in range(1, max_iters + 1):
+        n_iters = max_iters if li == len(widths) - 1 else min(max_iters, coarse_iters)
+        for it in range(1, n_iters + 1):
             iters += 1
             r, J = level.linearize(theta)
             w = 1.0 / np.maximum(np.abs(r), 0.01)  # IRLS: weighted least squares -> L1
@@ -222,6 +328,8 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                 break
         T_cur = (delta_sim3(theta, pivot, extent) @ T_cur).detach()
     final = history[-1][2] if history else math.nan
+    if level is not None:  # the reported loss: over the finest level's whole overlap
+        final = level.loss_full(level.render_full(theta))
     return RefineResult(T_cur, loss_initial if loss_initial is not None else math.nan, final, overlap, history, iters)
 
 

@@ -329,6 +329,32 @@ if _numba is not None:
                          R, t, center, k, sh, g, g, means2d, conics, colors, depths, radii)
 
     @_njit(parallel=True, cache=True)
+    def _project_fd_kernel(means, cov, sh, Rs, ts, centers, zscale, k, inv_h, means2d, conics, colors, depths,
+                           radii, d_means2d, d_conics, d_colors, d_depths, d_radii):
+        """Projection at pose 0 and forward-difference tangents along poses 1..P (divided by the step
+        inv_h = 1/h), in one pass over the Gaussians; depths are multiplied by zscale[pose]."""
+        P = Rs.shape[0] - 1
+        for g in _numba.prange(means.shape[0]):
+            m0, m1, m2 = means[g, 0], means[g, 1], means[g, 2]
+            s00, s01, s02 = cov[g, 0, 0], cov[g, 0, 1], cov[g, 0, 2]
+            s10, s11, s12 = cov[g, 1, 0], cov[g, 1, 1], cov[g, 1, 2]
+            s20, s21, s22 = cov[g, 2, 0], cov[g, 2, 1], cov[g, 2, 2]
+            _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, Rs[0], ts[0], centers[0], k,
+                         sh, g, g, means2d, conics, colors, depths, radii)
+            z0 = depths[g] * zscale[0]
+            depths[g] = z0
+            for q in range(P):
+                _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, Rs[q + 1], ts[q + 1],
+                             centers[q + 1], k, sh, g, g, d_means2d[q], d_conics[q], d_colors[q], d_depths[q],
+                             d_radii)
+                for c in range(2):
+                    d_means2d[q, g, c] = (d_means2d[q, g, c] - means2d[g, c]) * inv_h
+                for c in range(3):
+                    d_conics[q, g, c] = (d_conics[q, g, c] - conics[g, c]) * inv_h
+                    d_colors[q, g, c] = (d_colors[q, g, c] - colors[g, c]) * inv_h
+                d_depths[q, g] = (d_depths[q, g] * zscale[q + 1] - z0) * inv_h
+
+    @_njit(parallel=True, cache=True)
     def _cull_kernel(means, R, t, k, keep):
         """frustum_cull's test per Gaussian (keep[g] = 1 or 0)."""
         for g in _numba.prange(means.shape[0]):
@@ -422,6 +448,23 @@ def _project_covariances_numba(means, cov_world, sh, R, t, intrinsics, near):
         _project_cov_kernel(_np_of(means, dt), _np_of(cov_world, dt), _np_of(sh, dt), Rn, tn, center,
                             _constants(intrinsics, near, dt), *out)
     return tuple(torch.from_numpy(o) for o in out)
+
+
+def project_pose_tangents(means, cov_world, sh, Rs, ts, zscale, intrinsics, *, near: float, step: float):
+    """project_covariances (float64 numpy in and out) at the world-to-camera pose (Rs[0], ts[0]), and
+    the forward-difference tangents (pose q minus pose 0) / step along poses 1..P, depths times
+    zscale[q]: one pass over the Gaussians instead of P + 1. Returns (means2d, conics, colors,
+    depths, radii) and the tangents (d_means2d (P, N, 2), d_conics, d_colors, d_depths (P, N))."""
+    f = lambda x: _np.ascontiguousarray(x, dtype=_np.float64)  # noqa: E731
+    means, cov_world, sh, Rs, ts, zscale = map(f, (means, cov_world, sh, Rs, ts, zscale))
+    n, P = means.shape[0], Rs.shape[0] - 1
+    centers = -_np.einsum("pji,pj->pi", Rs, ts)
+    base = _outputs(n, _np.float64)
+    tang = (_np.empty((P, n, 2)), _np.empty((P, n, 3)), _np.empty((P, n, 3)), _np.empty((P, n)))
+    with _threads(n * (P + 1)):
+        _project_fd_kernel(means, cov_world, sh, Rs, ts, centers, zscale, _constants(intrinsics, near, _np.float64),
+                           1.0 / step, *base, *tang, _np.empty(n))
+    return base, tang
 
 
 def _project_numba(means, quats, log_scales, opacity_logits, sh, camera, near, cull):
