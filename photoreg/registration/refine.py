@@ -62,6 +62,8 @@ def _relevant(model: GaussianModel, cameras: list[Camera], near: float) -> Gauss
 
 
 _FD_STEP = 1e-6
+_IRLS_EPS = 0.01
+_EXTRAPOLATE = (2.0, 4.0)
 
 
 def _rotvec_np(w: np.ndarray) -> np.ndarray:
@@ -303,7 +305,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
         for it in range(1, n_iters + 1):
             iters += 1
             r, J = level.linearize(theta)
-            w = 1.0 / np.maximum(np.abs(r), 0.01)  # IRLS: weighted least squares -> L1
+            w = 1.0 / np.maximum(np.abs(r), _IRLS_EPS)  # IRLS: weighted least squares -> L1
             H = (J.T * w) @ J
             g = (J.T * w) @ r
             accepted = converged = False
@@ -317,8 +319,18 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                 objective_c = level.objective(out)
                 if objective_c < objective:
                     gain = objective - objective_c
+                    theta0 = theta
                     theta, objective, loss, accepted = cand, objective_c, level.loss(out), True
                     lam = max(lam / 4, 1e-7)
+                    # IRLS on L1 converges linearly along a steady direction: try the step made longer
+                    for factor in _EXTRAPOLATE:
+                        cand = theta0 + factor * step
+                        out = level.render_all(cand)
+                        objective_c = level.objective(out)
+                        if objective_c >= objective:
+                            break
+                        gain += objective - objective_c
+                        theta, objective, loss = cand, objective_c, level.loss(out)
                     break
                 lam *= 10
             history.append((width, it, loss))
