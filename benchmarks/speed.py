@@ -120,7 +120,10 @@ def install_baseline(commit: str, work: Path) -> tuple[Path, Path]:
     py = venv / "bin" / "python"
     if not py.exists():
         sh([sys.executable, "-m", "venv", "--system-site-packages", str(venv)])
-        sh([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "-e", str(src)])
+        try:  # the build backend (setuptools + wheel) from the index; else the system's
+            sh([str(py), "-m", "pip", "install", "-q", "--no-deps", "-e", str(src)])
+        except subprocess.CalledProcessError:
+            sh([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "-e", str(src)])
     return py, src
 
 
@@ -215,7 +218,7 @@ def best(rows):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", default="7dab60a")
-    ap.add_argument("--pairs", default="demo,100k,1m,real")
+    ap.add_argument("--pairs", default="demo,real,100k,1m")
     ap.add_argument("--baseline-pairs", default=None, help="pairs the baseline also runs (default: all)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per register run")
@@ -223,7 +226,12 @@ def main():
     ap.add_argument("--profile-top", type=int, default=8)
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--out", default=str(RESULTS / "speed"))
+    ap.add_argument("--report-from", default=None, help="only rewrite the .md from this .json")
     args = ap.parse_args()
+    if args.report_from:
+        doc = json.loads(Path(args.report_from).read_text())
+        Path(args.out + ".md").write_text(report(doc["meta"], doc["results"]))
+        return
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     names = [p for p in args.pairs.split(",") if p]
@@ -260,11 +268,11 @@ def main():
                          "sizes": json.loads((pair / "truth.json").read_text())}
         if not args.no_profile:
             results[name]["profile"] = profile(sys.executable, ROOT, pair, args.profile_top)
-    meta = {"baseline": commit, "head": head, "dirty": dirty, "repeats": args.repeats, "warm": warm,
-            "nproc": os.cpu_count(), "load_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out + ".json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
-    Path(args.out + ".md").write_text(report(meta, results))
+        meta = {"baseline": commit, "head": head, "dirty": dirty, "repeats": args.repeats, "warm": warm,
+                "nproc": os.cpu_count(), "load_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # after every pair: a partial run still reports
+        Path(args.out + ".json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+        Path(args.out + ".md").write_text(report(meta, results))
     print(report(meta, results))
 
 
@@ -327,7 +335,7 @@ def report(meta, results) -> str:
         if res and res["best"].get("baseline") and res["best"].get("new"):
             ratio = res["best"]["baseline"]["wall_s"] / res["best"]["new"]["wall_s"]
             L.append(f"- {name}: {ratio:.1f}x faster end to end (target >= {TARGETS['ratio']:.0f}x: "
-                     ("met" if ratio >= TARGETS["ratio"] else f"missed by a factor {TARGETS['ratio'] / ratio:.2f}") + ").")
+                     + ("met" if ratio >= TARGETS["ratio"] else f"missed by a factor {TARGETS['ratio'] / ratio:.2f}") + ").")
     res = results.get("1m")
     if res and res["best"].get("new") and not res["best"]["new"].get("timed_out"):
         n = res["best"]["new"]

@@ -23,8 +23,23 @@ from .model import GaussianModel
 from .rendering import RenderOutput, render
 from .io import load_model, read_cameras, save_model, write_cameras_json
 from .registration.pipeline import RegistrationConfig, RegistrationResult, register
-from .registration.multi import MultiConfig, MultiRegistrationResult, register_many
-from .registration.finetune import FinetuneConfig, FinetuneResult, finetune
+
+# imported on first use (PEP 562): the multi-model registration pulls in scipy.spatial (pose graph)
+# and the fine-tune the trainer, which `photoreg register` of two models never needs
+_LAZY = {"MultiConfig": "registration.multi", "MultiRegistrationResult": "registration.multi",
+         "register_many": "registration.multi", "FinetuneConfig": "registration.finetune",
+         "FinetuneResult": "registration.finetune", "finetune": "registration.finetune"}
+
+
+def __getattr__(name):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'photoreg' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
 
 
 def train(*args, **kwargs):

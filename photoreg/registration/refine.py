@@ -173,6 +173,7 @@ class _Level:
                                  "rgb": t_rgb.reshape(-1, 3)[sel], "dmask": d_sel,
                                  "depth": t_dep.reshape(-1)[sel][d_sel]})
         self.n_samples = int(sum(s["n"] for s in self.samples))
+        self._used: dict = {}
 
     def _poses(self, thetas, cam):
         return _poses_np(np.atleast_2d(np.asarray(thetas, dtype=np.float64)), self.pivot_np, self.extent,
@@ -192,7 +193,7 @@ class _Level:
                 out.append((r.rgb.numpy(), r.depth.numpy() * s, r.alpha.numpy()))
         return out
 
-    def _project(self, v, theta, tangents: bool):
+    def _project(self, v, theta, tangents: bool, index=None):
         cam = self.cams[v]
         th = np.asarray(theta, dtype=np.float64)
         thetas = [th]
@@ -202,29 +203,37 @@ class _Level:
                 e[k] += _FD_STEP
                 thetas.append(e)
         Rs, ts, ss = self._poses(np.stack(thetas), cam)
-        means, cov, sh, _ = self.views_np[v]
+        means, cov, sh, opac = self.views_np[v]
+        if index is not None:
+            means, cov, sh, opac = means[index], cov[index], sh[index], opac[index]
         # tangents of the projected Gaussians by forward differences in float64, all 7 in one pass
         # over the Gaussians: the projection is smooth (footprints and thresholds live in the
         # compositor) and the step's truncation error is ~1e-6 relative
-        return project_pose_tangents(means, cov, sh, Rs, ts, ss, intrinsics_of(cam), near=self.near, step=_FD_STEP)
+        return project_pose_tangents(means, cov, sh, Rs, ts, ss, intrinsics_of(cam), near=self.near,
+                                     step=_FD_STEP), opac
 
-    def _composite(self, v, theta, tangents: bool):
+    def _composite(self, v, theta, tangents: bool, index=None, used=None):
         cam, smp = self.cams[v], self.samples[v]
-        (m2, con, col, z, radii), tang = self._project(v, theta, tangents)
+        ((m2, con, col, z, radii), tang), opac = self._project(v, theta, tangents, index)
         if not tangents:
             n = m2.shape[0]
             tang = (np.empty((0, n, 2)), np.empty((0, n, 3)), np.empty((0, n, 3)), np.empty((0, n)))
-        return composite_jvp_at(m2, con, col, self.views_np[v][3], z, radii, cam.width, cam.height, *tang,
-                                smp["index"], n_pixels=smp["n"])
+        return composite_jvp_at(m2, con, col, opac, z, radii, cam.width, cam.height, *tang,
+                                smp["index"], n_pixels=smp["n"], used=used)
+
+    def _render_view(self, v, theta):
+        """B at view v's sampled pixels, and which of its Gaussians those pixels depend on."""
+        used = np.zeros(self.views_np[v][0].shape[0], np.uint8)
+        (rgb, dacc, alpha), _ = self._composite(v, theta, False, used=used)
+        cache = self._used.setdefault(v, {})
+        if len(cache) >= 4:  # the last few parameter vectors rendered (the accepted one among them)
+            cache.pop(next(iter(cache)))
+        cache[np.asarray(theta, dtype=np.float64).tobytes()] = np.flatnonzero(used)
+        return rgb, np.where(alpha > 1e-6, dacc / np.maximum(alpha, 1e-6), 0.0), alpha
 
     def render_all(self, theta):
         """(rgb (n, 3), depth in A's units (n,), alpha (n,)) of B at each view's sampled pixels."""
-        out = []
-        for v in range(len(self.cams)):
-            (rgb, dacc, alpha), _ = self._composite(v, theta, False)
-            out.append((rgb, np.where(alpha > 1e-6, dacc / np.maximum(alpha, 1e-6), 0.0), alpha))
-        return out
-
+        return [self._render_view(v, theta) for v in range(len(self.cams))]
     def _residual_view(self, rgb, depth, smp):
         r = [(rgb - smp["rgb"]).reshape(-1)]
         if self.depth_weight > 0:
@@ -249,8 +258,13 @@ class _Level:
     def linearize(self, theta):
         """Residuals at the sampled pixels and their Jacobian (forward mode through the compositor)."""
         res, jac = [], []
+        key = np.asarray(theta, dtype=np.float64).tobytes()
         for v, smp in enumerate(self.samples):
-            (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = self._composite(v, theta, True)
+            if key not in self._used.get(v, {}):
+                self._render_view(v, theta)
+            # only the Gaussians the sampled pixels depend on at theta (found by the render there):
+            # the same pixels, at a fraction of the projection and compositing cost
+            (rgb, dacc, alpha), (d_rgb, d_dacc, d_alpha) = self._composite(v, theta, True, index=self._used[v][key])
             safe = np.maximum(alpha, 1e-6)
             depth = np.where(alpha > 1e-6, dacc / safe, 0.0)
             res.append(self._residual_view(rgb, depth, smp))

@@ -25,8 +25,10 @@ T_EPS = 1e-4
 
 @njit(parallel=True, cache=True)
 def _jvp_kernel(means, conics, colors, opac, depths, half, dmeans, dconics, dcolors, ddepths,
-                offsets, ids, width, height, tiles_x, tiles_y, tile, pix_index, out, dout):
-    """out (n, 5): r g b depth_acc T_final of the n computed pixels; dout (n, P, 5): their tangents.
+                offsets, ids, width, height, tiles_x, tiles_y, tile, pix_index, out, dout, used):
+    """out (n, 5): r g b depth_acc T_final of the n computed pixels; dout (n, P, 5): their tangents;
+    used (N,) set to 1 for every Gaussian that reaches alpha >= 1/255 at a computed pixel before it
+    stopped (the only ones the result depends on: a render of just those gives the same pixels).
 
     pix_index (H, W): the row of out for each computed pixel, -1 for pixels that are skipped.
 
@@ -124,6 +126,7 @@ def _jvp_kernel(means, conics, colors, opac, depths, half, dmeans, dconics, dcol
                 alpha = min(ALPHA_MAX, raw)
                 if alpha < ALPHA_MIN:
                     continue
+                used[g] = 1  # benign race: every writer stores 1
                 Tp = T[p]
                 next_T = Tp * (1.0 - alpha)
                 if next_T <= T_EPS:
@@ -181,11 +184,12 @@ def _tile_lists(means2d, radii, width, height, depths):
 
 
 def composite_jvp_at(means2d, conics, colors, opacities, depths, radii, width, height,
-                     d_means2d, d_conics, d_colors, d_depths, pix_index, n_pixels=None):
+                     d_means2d, d_conics, d_colors, d_depths, pix_index, n_pixels=None, used=None):
     """composite_jvp at the pixels pix_index >= 0 only, compactly: pixel with pix_index = r is row r.
 
     Returns (rgb (n, 3), depth_acc (n,), alpha (n,)) and tangents (n, P, 3), (n, P), (n, P) (black
-    background). P may be 0 (a render of those pixels only)."""
+    background). P may be 0 (a render of those pixels only). used: an (N,) uint8 array that gets 1
+    for each Gaussian the pixels depend on (the same pixels come from those Gaussians alone)."""
     f = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
     means2d, conics, colors, opacities, depths, radii = map(f, (means2d, conics, colors, opacities, depths, radii))
     d_means2d, d_conics, d_colors, d_depths = map(f, (d_means2d, d_conics, d_colors, d_depths))
@@ -210,7 +214,8 @@ def composite_jvp_at(means2d, conics, colors, opacities, depths, radii, width, h
     half = np.ascontiguousarray(half)
     with _threads_for(ids.shape[0] + n * (1 + P)):
         _jvp_kernel(means2d, conics, colors, opacities, depths, half, d_means2d, d_conics, d_colors, d_depths,
-                    offsets, ids, width, height, tiles_x, tiles_y, TILE, pix_index, out, dout)
+                    offsets, ids, width, height, tiles_x, tiles_y, TILE, pix_index, out, dout,
+                    np.zeros(means2d.shape[0], np.uint8) if used is None else used)
     return (out[:, :3], out[:, 3], 1.0 - out[:, 4]), (dout[:, :, :3], dout[:, :, 3], -dout[:, :, 4])
 
 
