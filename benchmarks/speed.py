@@ -106,7 +106,11 @@ print("PROFILE_JSON " + json.dumps(out))
 '''
 
 
+NEUTRAL = "/"  # working folder of every child: `python -c` puts it first on sys.path, ahead of PYTHONPATH
+
+
 def sh(cmd, **kw):
+    kw.setdefault("cwd", NEUTRAL)
     return subprocess.run(cmd, check=True, text=True, capture_output=True, **kw)
 
 
@@ -138,7 +142,7 @@ def make_pairs(names, work: Path, py: str) -> dict:
             t0 = time.perf_counter()
             print(f"[speed] making pair {name}", file=sys.stderr, flush=True)
             subprocess.run([py, "-c", _MAKE_PAIR, name, str(d), str(SCENE_SIZES.get(name, 0)), str(REAL_PLY)],
-                           check=True, env=_env(ROOT))
+                           check=True, env=_env(ROOT), cwd=NEUTRAL)
             print(f"[speed]   {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         pairs[name] = d
     return pairs
@@ -157,7 +161,8 @@ def run_register(py: str, tree: Path, pair: Path, out: Path, timeout: float) -> 
     if (pair / "cameras_a.json").exists():
         cmd += ["--cameras-a", str(pair / "cameras_a.json"), "--cameras-b", str(pair / "cameras_b.json")]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            cwd=NEUTRAL)
     deadline = t0 + timeout
     while True:
         pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
@@ -202,7 +207,8 @@ def errors(matrix, pair: Path) -> dict | None:
 
 
 def profile(py: str, tree: Path, pair: Path, top: int) -> dict | None:
-    p = subprocess.run([py, "-c", _PROFILE, str(pair), str(top)], env=_env(tree), capture_output=True, text=True)
+    p = subprocess.run([py, "-c", _PROFILE, str(pair), str(top)], env=_env(tree), capture_output=True, text=True,
+                       cwd=NEUTRAL)
     for line in p.stdout.splitlines():
         if line.startswith("PROFILE_JSON "):
             return json.loads(line[len("PROFILE_JSON "):])
@@ -225,6 +231,7 @@ def main():
     ap.add_argument("--work", default="/tmp/photoreg-speed")
     ap.add_argument("--profile-top", type=int, default=8)
     ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--profile-pairs", default="demo,real,100k,1m")
     ap.add_argument("--out", default=str(RESULTS / "speed"))
     ap.add_argument("--report-from", default=None, help="only rewrite the .md from this .json")
     args = ap.parse_args()
@@ -266,7 +273,7 @@ def main():
                 runs[label].append(r)
         results[name] = {"runs": runs, "best": {k: best(v) for k, v in runs.items() if v},
                          "sizes": json.loads((pair / "truth.json").read_text())}
-        if not args.no_profile:
+        if not args.no_profile and name in args.profile_pairs.split(","):
             results[name]["profile"] = profile(sys.executable, ROOT, pair, args.profile_top)
         meta = {"baseline": commit, "head": head, "dirty": dirty, "repeats": args.repeats, "warm": warm,
                 "nproc": os.cpu_count(), "load_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
