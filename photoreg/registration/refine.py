@@ -280,7 +280,7 @@ class _Level:
 def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: list[Camera], *,
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
            backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
-           max_pixels: int | None = 2048, coarse_iters: int = 4, progress=None) -> RefineResult:
+           max_pixels: int | None = 4096, coarse_iters: int = 4, progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
