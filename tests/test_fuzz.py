@@ -624,7 +624,7 @@ class Runner:
             elif outdir is not None and outdir.exists():
                 problem = "output directory created for a bad input"
         if problem:
-            self.failures.append(f"{label}: {problem}: {err.strip()[:300]!r}")
+            self.failures.append(f"{label}: {problem}: {err.strip()[-700:]!r}")
         return rc
 
 
@@ -704,7 +704,7 @@ def test_fuzz_ply_cameras_matrices(tmp_path, capsys, stub_register, monkeypatch)
         runner.expect(label + " register", ["register", path, other, "-o", out, "--quiet"], usable,
                       ok_codes=(0, 3), names=path, outdir=out)
         if usable:
-            assert (out / "registration.json").is_file(), label
+            assert (out / "registration.json").is_file(), (label, runner.failures[-1:])
         path.unlink()
         shutil.rmtree(out, ignore_errors=True)
 

@@ -184,6 +184,13 @@ def icp_sim3(a: Cloud, b: Cloud, T: Sim3, *, iterations: int = 15, start_units: 
         r = np.concatenate([wp * rp, wq * rq.reshape(-1)])
         H = J.T @ J + 1e-9 * np.eye(7) * np.trace(J.T @ J)
         delta = -np.linalg.solve(H, J.T @ r)
+        if not np.isfinite(delta).all():
+            break
+        # a trust region: degenerate pairs (e.g. all points at one place) can ask for any step
+        delta[0] = float(np.clip(delta[0], -0.5, 0.5))
+        wn = float(np.linalg.norm(delta[1:4]))
+        if wn > 0.5:
+            delta[1:4] *= 0.5 / wn
         ds, w, dt = delta[0], delta[1:4], delta[4:]
         dR = rotvec_np(w)
         # x' = (1 + ds) dR (x - c) + c + dt, applied on top of T

@@ -287,7 +287,11 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
             continue
         t0 = time.perf_counter()
         _log(config, f"hypotheses from {name}")
-        found = _generator(name)(model_a, model_b, config.seed)
+        try:
+            found = _generator(name)(model_a, model_b, config.seed)
+        except (ArithmeticError, np.linalg.LinAlgError) as e:  # a generator may fail on a pair: the others go on
+            found = []
+            stages.setdefault("generator_failures", {})[name] = f"{type(e).__name__}: {e}"
         hypotheses += found
         timings[f"hypotheses_{name}"] = time.perf_counter() - t0
 
