@@ -166,7 +166,9 @@ class _Level:
         self.dmasks = [m & (t.alpha.numpy() > 0.95) & (ab > 0.95) for m, t, ab in zip(self.masks, self.targets, alpha)]
         self.n_mask = int(sum(m.sum() for m in self.masks))
         union = sum(int(((t.alpha > 0.5) | (torch.as_tensor(ab) > 0.5)).sum()) for t, ab in zip(self.targets, alpha))
-        self.overlap = self.n_mask / max(union, 1)
+        # the overlap fraction (confidence evidence) counts every pixel both render, same surface or not
+        both = sum(int(((t.alpha > 0.5) & (torch.as_tensor(ab) > 0.5)).sum()) for t, ab in zip(self.targets, alpha))
+        self.overlap = both / max(union, 1)
         self.out0 = out
         self.loss0 = self.loss_full(out)
         # the pixels the residual is taken at: compact targets and a pixel -> row map per view
