@@ -176,6 +176,14 @@ def build_cases(args) -> list[dict]:
     return cases
 
 
+def _sim3_of(d: dict) -> Sim3:
+    """A stored transform (registration.json's schema), without from_matrix's checks: a generator's
+    hypothesis may have an extreme scale (its determinant underflows) and still be reported."""
+    M = torch.as_tensor(d["matrix"], dtype=torch.float64)
+    s = torch.tensor(float(d["scale"]), dtype=torch.float64)
+    return Sim3(s, M[:3, :3] / s, M[:3, 3])
+
+
 def run_case(case: dict, config) -> dict:
     from photoreg.registration.pipeline import register
 
@@ -200,8 +208,7 @@ def run_case(case: dict, config) -> dict:
     if truth is not None:
         ext = robust_extent(a.means)
         out["errors"] = errors(r.transform, truth, b.means, ext)
-        out["hypothesis_errors"] = [errors(Sim3.from_matrix(h["transform"]["matrix"]), truth, b.means, ext)
-                                    for h in hyps]
+        out["hypothesis_errors"] = [errors(_sim3_of(h["transform"]), truth, b.means, ext) for h in hyps]
     return out
 
 
