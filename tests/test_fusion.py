@@ -108,10 +108,71 @@ def test_visibility_fusion_is_equivariant_under_sim3(scene):
 
 
 def test_auto_mode_and_missing_cameras():
-    assert fusion_mode("auto", ([1], [2])) == "visibility"
-    assert fusion_mode("auto", (None, [2])) == "concat"
-    assert fusion_mode("auto", None) == "concat"
+    assert fusion_mode("auto", ([1], [2])) == "select"
+    assert fusion_mode("auto", (None, [2])) == "select"
+    assert fusion_mode("auto", None) == "select"
     assert fusion_mode("resolve", ([1], [2])) == "resolve"
     a = _wall(0, 1, 0.5, seed=0, n=20)
     with pytest.raises(ValueError, match="cameras"):
         fuse([a, a], [Sim3.identity(), Sim3.identity()], mode="visibility", cameras=[_cameras([0.5]), []])
+
+
+# ------------------------------------------------------------------------------------------------
+# select fusion (registration/select.py) and colour harmonisation (registration/harmonise.py)
+# ------------------------------------------------------------------------------------------------
+def _textured_wall(x_lo, x_hi, seed, wrong_from=None, wrong_to=None, n=2500):
+    """Gaussians on z = 0 coloured by the truth's texture (a function of x, y), except in
+    [wrong_from, wrong_to] of x, where they carry a flat wrong grey (a model's guess of a region its
+    cameras never saw). Returns the model and the mask of its wrong Gaussians."""
+    g = np.random.default_rng(seed)
+    p = np.stack([g.uniform(x_lo, x_hi, n), g.uniform(-1.2, 1.2, n), np.zeros(n)], 1)
+    ls = np.log(np.tile([0.05, 0.05, 0.004], (n, 1)))
+    grey = 0.5 + 0.35 * np.sin(3.0 * p[:, 0]) * np.cos(2.0 * p[:, 1])
+    wrong = np.zeros(n, bool) if wrong_from is None else (p[:, 0] > wrong_from) & (p[:, 0] < wrong_to)
+    grey = np.where(wrong, 0.08, grey)
+    m = _model(p, ls, 0.5)
+    sh = m.sh.clone()
+    sh[:, 0, :] = torch.tensor((grey - 0.5) / C0, dtype=torch.float32)[:, None]
+    return GaussianModel(m.means, m.quats, m.log_scales, m.opacity_logits, sh), wrong
+
+
+@pytest.fixture(scope="module")
+def painted():
+    # each model reconstructed the whole wall, right where its cameras looked and wrong (dark) beyond
+    a, wrong_a = _textured_wall(-2.0, 2.0, seed=4, wrong_from=0.7, wrong_to=2.0)
+    b, wrong_b = _textured_wall(-2.0, 2.0, seed=5, wrong_from=-2.0, wrong_to=-0.7)
+    truth, _ = _textured_wall(-2.0, 2.0, seed=6, n=5000)
+    cams_a, cams_b = _cameras(np.linspace(-1.8, -0.4, 6)), _cameras(np.linspace(0.4, 1.8, 6))
+    test = _cameras(np.linspace(-1.5, 1.5, 7))
+    return dict(a=a, b=b, wrong=(wrong_a, wrong_b), truth=truth, cams=(cams_a, cams_b), test=test)
+
+
+def _psnr_to_truth(model, sc):
+    from photoreg.eval.metrics import psnr
+    from photoreg.rendering import render
+
+    with torch.no_grad():
+        return [psnr(render(model, c, backend="numba").rgb, render(sc["truth"], c, backend="numba").rgb)
+                for c in sc["test"]]
+
+
+def test_select_drops_each_models_guesses_where_the_other_saw(painted):
+    sc = painted
+    info = {}
+    fused = fuse([sc["a"], sc["b"]], [Sim3.identity(), Sim3.identity()], mode="select", cameras=list(sc["cams"]),
+                 info=info)
+    keep = [k.numpy() for k in info["keep"]]
+    for k, wrong, model, other_wrong_side in zip(keep, sc["wrong"], (sc["a"], sc["b"]), (-1, 1)):
+        # oracle: by construction, which Gaussians carry the wrong colour; where the other model is
+        # wrong, this one's right Gaussians are the only right ones (duplicates elsewhere may go; some
+        # are hidden behind the others on this opaque wall, no view asks for them: 0.87 measured)
+        x = model.means[:, 0].numpy() * other_wrong_side
+        other_wrong_x = x > 0.75
+        assert k[wrong].mean() < 0.1, k[wrong].mean()
+        assert k[~wrong & other_wrong_x].mean() > 0.75, k[~wrong & other_wrong_x].mean()
+    sel = _psnr_to_truth(fused, sc)
+    cat = _psnr_to_truth(fuse([sc["a"], sc["b"]], [Sim3.identity()] * 2, mode="concat"), sc)
+    single = [_psnr_to_truth(m, sc) for m in (sc["a"], sc["b"])]
+    best = single[int(np.argmax([np.mean(s) for s in single]))]
+    assert np.mean(sel) > np.mean(cat) + 3 and np.mean(sel) > np.mean(best) + 3, (sel, cat, best)
+    assert min(np.array(sel) - np.array(best)) > -0.5

@@ -11,17 +11,19 @@ from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
 from ..model import GaussianModel
 
-FUSE_MODES = ("visibility", "concat", "resolve")
+FUSE_MODES = ("select", "visibility", "concat", "resolve")
 VISIBILITY_MARGIN = 0.1  # depth tolerance, relative (how it was chosen: BENCHMARKS.md, fusion modes)
 MAX_VISIBILITY_CAMERAS = 64  # per model, evenly spaced through its list
 VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface renders
 
 
 def fusion_mode(mode: str, cameras) -> str:
-    """"auto" -> "visibility" when every model came with cameras, else "concat"."""
+    """"auto" -> "select" (registration/select.py): with every model's cameras when they came with
+    them, else from viewpoints chosen for each model (measured against the other modes:
+    benchmarks/results/fusion.md)."""
     if mode != "auto":
         return mode
-    return "visibility" if cameras is not None and all(c for c in cameras) else "concat"
+    return "select"
 
 
 def fusion_summary(mode: str, models: list[GaussianModel], fused: GaussianModel) -> dict:
@@ -35,7 +37,7 @@ def common_sh_degree(models: list[GaussianModel]) -> int:
 
 def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "concat",
          cameras: list | None = None, voxel: float | None = None, margin: float = VISIBILITY_MARGIN,
-         backend: str = "auto") -> GaussianModel:
+         backend: str = "auto", info: dict | None = None) -> GaussianModel:
     """Transform models[i] by transforms[i] (into the first model's frame) and merge.
 
     mode="concat" stacks every Gaussian. mode="visibility" needs cameras[i], the cameras model i was
@@ -43,6 +45,10 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
     visibility_keep). mode="resolve" splits space into voxels and, where several
     models have Gaussians in a voxel, keeps only the model that reconstructed it at the finest scale
     (its Gaussians there are smallest: it saw that region closer or from more views).
+    mode="select" (registration/select.py) keeps, per region, the Gaussians of the model whose own
+    renders explain it: with cameras[i] given, at each model's cameras; without, at viewpoints chosen
+    for each model, trusting per pixel the model whose render is sharper. `info` (a dict) receives
+    what the selection measured.
     SH is truncated to the lowest degree among the models.
     """
     if mode not in FUSE_MODES:
@@ -54,6 +60,14 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
             raise ValueError("visibility fusion needs every model's cameras")
         placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         keep = visibility_keep(placed, placed_cams, margin=margin, backend=backend)
+        placed = [m.subset(k) for m, k in zip(placed, keep)]
+    if mode == "select" and len(placed) > 1:
+        from .select import select_keep
+
+        placed_cams = None
+        if cameras is not None and len(cameras) == len(models) and all(c for c in cameras):
+            placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
+        keep = select_keep(placed, placed_cams, backend=backend, info=info)
         placed = [m.subset(k) for m, k in zip(placed, keep)]
     if mode == "resolve" and len(placed) > 1:
         placed = _resolve_overlap(placed, voxel)
