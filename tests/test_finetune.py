@@ -207,3 +207,51 @@ def test_finetune_corrects_every_transform_of_three_models(two_robots):
         e0 = transform_errors(starts[k], truth, r["truth"].means, 4.0)
         e1 = transform_errors(res.transforms[k], truth, r["truth"].means, 4.0)
         assert e1["rotation_deg"] < 0.05 * e0["rotation_deg"] and e1["scale_rel"] < 0.05 * e0["scale_rel"], (k, e0, e1)
+
+
+# ------------------------------------------------------------------------------------------------
+# phase 1 (transforms only, trust region, held-out choice): the oracle is the known transform G
+# ------------------------------------------------------------------------------------------------
+def _phase1(r, start, models=None, **kw):
+    cfg = FinetuneConfig(iterations=0, **kw)
+    return finetune(models or [r["a"], r["b"]], [None, start], [r["data_a"], r["data_b"]], config=cfg)
+
+
+def test_started_from_the_truth_it_stays_there(two_robots):
+    r = two_robots
+    res = _phase1(r, G.inverse())
+    e = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)
+    assert e["rotation_deg"] < 0.05 and e["scale_rel"] < 1e-3 and e["translation_frac"] < 1e-3, e
+    ph = res.config["phase1"]
+    assert ph["held_out_images"] == 2 and ph["checkpoints"][0][0] == 0  # min(2, 6 // 4) of each dataset
+
+
+def test_started_from_a_registration_it_ends_closer_and_within_the_trust_region(two_robots):
+    r = two_robots
+    start = ERROR @ G.inverse()
+    res = _phase1(r, start)
+    e0 = transform_errors(start, G.inverse(), r["b"].means, 4.0)
+    e1 = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)
+    assert e1["rotation_deg"] < 0.2 * e0["rotation_deg"] and e1["scale_rel"] < 0.3 * e0["scale_rel"], (e0, e1)
+    # a start beyond the trust region: the transform moves at most trust_rotation_deg, and towards the truth
+    far = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
+    res = _phase1(r, far, trust_rotation_deg=1.0)
+    moved = transform_errors(res.transforms[1], far, r["b"].means, 4.0)["rotation_deg"]
+    e_far = transform_errors(far, G.inverse(), r["b"].means, 4.0)["rotation_deg"]
+    e_end = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)["rotation_deg"]
+    assert moved <= 1.0 + 1e-6 and e_end <= e_far + 1e-9, (moved, e_far, e_end)
+
+
+def test_it_never_reports_a_transform_the_held_out_images_reject(two_robots):
+    """Wrong Gaussians in B (colours and opacities): the photometric optimum of the transform is no
+    longer where the truth is; from the truth the fine-tune keeps it, from a registration it ends no
+    further from the truth than it started."""
+    r = two_robots
+    models = [r["a"], _degraded(r["b"], seed=2)]
+    res = _phase1(r, G.inverse(), models=models)
+    e = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)
+    assert e["rotation_deg"] < 0.05 and e["scale_rel"] < 1e-3, e
+    start = ERROR @ G.inverse()
+    res = _phase1(r, start, models=models)
+    e0, e1 = (transform_errors(T, G.inverse(), r["b"].means, 4.0) for T in (start, res.transforms[1]))
+    assert e1["rotation_deg"] <= e0["rotation_deg"] and e1["scale_rel"] <= e0["scale_rel"] + 1e-9, (e0, e1)

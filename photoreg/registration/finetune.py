@@ -14,6 +14,16 @@ densification or opacity resets; the model's SH bands are active from the first 
 rates decay x0.1 over the run: means from a tenth of training's initial rate, transforms from
 `lr_transform` per step (radians, log-scale, fraction of the cameras' extent), each transform
 composed about the centre of the fused Gaussians so that a rotation does not drag a translation.
+
+Two phases. Phase 1 (`transform_iterations` steps, when a transform may move) moves only the
+transforms, the Gaussians frozen as registered, inside a trust region (`trust_rotation_deg`,
+`trust_translation` of the cameras' extent, `trust_scale` in log-scale) around the starting
+transforms. A few training images of every dataset (`holdout` of them) are held out of phase 1:
+the transforms of the checkpoint (the start included) that predicts them best are kept, and a
+moved one only when it predicts them better than the start by `accept_margin` (relative L1) on
+the mean and on most held-out images; so the fine-tune never reports a transform that the
+held-out images say is worse than where it began. Phase 2 (`iterations` steps) then optimises
+the Gaussians on every image with those transforms fixed.
 """
 
 from __future__ import annotations
@@ -36,8 +46,15 @@ __all__ = ["FinetuneConfig", "FinetuneResult", "finetune", "combine_data"]
 
 @dataclass
 class FinetuneConfig:
-    iterations: int = 500
+    iterations: int = 500  # phase 2: the Gaussians
     refine_transforms: bool = True  # False: the transforms are kept as given, only the Gaussians move
+    transform_iterations: int = 150  # phase 1: the transforms only
+    trust_rotation_deg: float = 2.0  # phase 1 stays within this of the starting transform ...
+    trust_translation: float = 0.02  # ... this fraction of the cameras' extent ...
+    trust_scale: float = 0.02  # ... and this in log-scale
+    holdout: int = 2  # training images per dataset (of at least 4) held out of phase 1 to choose its transforms
+    check_every: int = 25  # phase-1 checkpoints scored on the held-out images
+    accept_margin: float = 0.002  # a moved transform must lower the held-out L1 by this fraction
     lr_transform: float = 1e-3
     lr_means: float = 1.6e-5  # x the cameras' extent
     lr_quats: float = 1e-3
@@ -73,6 +90,7 @@ class FinetuneResult:
         return {"iterations": self.config.get("iterations"), "refine_transforms": self.config.get("refine_transforms"),
                 "kept_gaussians": self.kept, "transform_change": changes,
                 "initial_matrices": [T.matrix().tolist() for T in self.initial_transforms],
+                "transform_phase": self.config.get("phase1"),
                 "loss_first": self.losses[0][1] if self.losses else None,
                 "loss_last": self.losses[-1][1] if self.losses else None,
                 "seconds": self.seconds}
@@ -103,12 +121,37 @@ def _params(model: GaussianModel) -> dict:
     return {k: v.detach().to(torch.float32).clone().requires_grad_(True) for k, v in model.tensors().items()}
 
 
+def _holdout_split(datasets, n_hold: int):
+    """[(i, j)] training views and held-out views: n_hold images of every dataset of at least 4, evenly
+    spaced through it."""
+    train, hold = [], []
+    for i, d in enumerate(datasets):
+        n = len(d)
+        h = min(n_hold, n // 4) if n_hold > 0 else 0
+        held = set(np.linspace(0, n - 1, h + 2)[1:-1].round().astype(int).tolist()) if h else set()
+        for j in range(n):
+            (hold if j in held else train).append((i, j))
+    return train, hold
+
+
+def _clamp_trust(d: torch.Tensor, cfg) -> None:
+    """Project a transform increment (log-scale, rotation vector, translation / extent) into the trust region."""
+    with torch.no_grad():
+        d[0].clamp_(-cfg.trust_scale, cfg.trust_scale)
+        for sl, lim in ((slice(1, 4), math.radians(cfg.trust_rotation_deg)), (slice(4, 7), cfg.trust_translation)):
+            n = float(d[sl].norm())
+            if n > lim:
+                d[sl] *= lim / n
+
+
 def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = None,
              callback=None) -> FinetuneResult:
     """Fuse `models` (each in its own frame, transforms[i] into models[0]'s frame, transforms[0]
     the identity) and optimise the fused model and the transforms on every dataset's images
-    (datasets[i]: model i's images, its cameras in model i's frame)."""
+    (datasets[i]: model i's images, its cameras in model i's frame): phase 1 the transforms, phase 2
+    the Gaussians (module docstring)."""
     from ..progress import progress_bar
+    from ..rendering.numba_backend import composite as _composite  # noqa: F401  (numba compiled once)
     from .fuse import common_sh_degree, visibility_keep
 
     cfg = config or FinetuneConfig()
@@ -128,46 +171,104 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
     keep = visibility_keep([transform_model(m, T) for m, T in zip(models, initial)],
                            [[T.apply_to_camera(c) for c in d.cameras] for d, T in zip(datasets, initial)])
     moving = list(range(1, len(models))) if cfg.refine_transforms else []
-    # a part whose transform is fixed is placed once; a moving one is transformed at every step
-    parts = [m.subset(k) if i in moving else transform_model(m.subset(k), initial[i])
-             for i, (m, k) in enumerate(zip(models, keep))]
-    params = [_params(p) for p in parts]
+    parts = [m.subset(k) for m, k in zip(models, keep)]
     placed_cams = [[initial[i].apply_to_camera(c) for c in d.cameras] for i, d in enumerate(datasets)]
-    centre = torch.cat([initial[i].apply(p.means.double()) if i in moving else p.means.double()
-                        for i, p in enumerate(parts)]).mean(0)
+    centre = torch.cat([initial[i].apply(p.means.double()) for i, p in enumerate(parts)]).mean(0)
     extent = camera_extent([c for cams in placed_cams for c in cams])
-    lr0 = {"means": cfg.lr_means * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
-           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
-    opts = [Adam(p, lr0) for p in params]
-    deltas = {str(i): torch.zeros(7, dtype=torch.float64, requires_grad=True) for i in moving}
-    opt_t = Adam(deltas, {k: cfg.lr_transform for k in deltas})
     C = Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64), centre)
+    deltas = {str(i): torch.zeros(7, dtype=torch.float64, requires_grad=True) for i in moving}
 
     def transform(i: int) -> Sim3:  # model i -> the first model's frame, as optimised so far
+        if str(i) not in deltas:
+            return initial[i]
         d = deltas[str(i)]
         return C @ Sim3.from_params(d[0], d[1:4], d[4:] * extent) @ C.inverse() @ initial[i]
 
-    def gaussians(i: int, T: Sim3 | None) -> dict:
-        if T is None:
-            return params[i]
-        return transform_model(GaussianModel(**params[i]), T).tensors()
-
-    views = [(i, j) for i, d in enumerate(datasets) for j in range(len(d))]
     bg = torch.zeros(3)
-    losses, order = [], []
-    bar = progress_bar(cfg.iterations, "fine-tuning", cfg.progress)
+    losses, step_count = [], 0
+
+    def loss_of(rgb, gt):
+        return (1 - cfg.lambda_dssim) * (rgb - gt).abs().mean() + cfg.lambda_dssim * dssim_loss(rgb, gt)
+
+    bar = progress_bar((cfg.transform_iterations if moving else 0) + cfg.iterations, "fine-tuning", cfg.progress)
+    phase1 = None
+    if moving and cfg.transform_iterations > 0:
+        frozen = [{k: v.to(torch.float32) for k, v in p.tensors().items()} for p in parts]
+        train_views, hold_views = _holdout_split(datasets, cfg.holdout)
+        score_views = hold_views or train_views  # no dataset large enough to hold images out: score on all
+
+        def scene_at(Ts):
+            rows = [transform_model(GaussianModel(**frozen[k]), Ts[k]).tensors() if k in Ts else frozen[k]
+                    for k in range(len(parts))]
+            return {key: torch.cat([r[key].to(torch.float32) for r in rows]) for key in frozen[0]}
+
+        def camera(i, j, Ts, differentiable=False):
+            return (Ts[i].apply_to_camera(datasets[i].cameras[j], differentiable=differentiable) if i in Ts
+                    else placed_cams[i][j])
+
+        def score() -> list:
+            with torch.no_grad():
+                Ts = {k: transform(k).detach() for k in moving}
+                scene = scene_at(Ts)
+                return [float((render_train(scene, camera(i, j, Ts), degree, bg)[0] - datasets[i].images[j])
+                              .abs().mean()) for i, j in score_views]
+
+        opt_t = Adam(deltas, {k: cfg.lr_transform for k in deltas})
+        checks = [(0, score(), {k: v.detach().clone() for k, v in deltas.items()})]
+        order = []
+        for step in range(1, cfg.transform_iterations + 1):
+            if not order:
+                order = list(rng.permutation(len(train_views)))
+            i, j = train_views[order.pop()]
+            Ts = {k: transform(k) for k in moving}
+            rgb, _ = render_train(scene_at(Ts), camera(i, j, Ts, True), degree, bg)
+            loss = loss_of(rgb, datasets[i].images[j])
+            loss.backward()
+            f = math.exp(math.log(cfg.decay) * (step - 1) / max(1, cfg.transform_iterations - 1))
+            with torch.no_grad():
+                for k in deltas:
+                    opt_t.lrs[k] = cfg.lr_transform * f
+                opt_t.step(deltas)
+                for d in deltas.values():
+                    _clamp_trust(d, cfg)
+            lv = float(loss.detach())
+            step_count += 1
+            if step % cfg.log_every == 0 or step == 1:
+                losses.append((step_count, lv))
+            bar.update(1)
+            if callback is not None:
+                callback(step_count, lv)
+            if step % cfg.check_every == 0 or step == cfg.transform_iterations:
+                checks.append((step, score(), {k: v.detach().clone() for k, v in deltas.items()}))
+        base = np.array(checks[0][1])
+        best = 0
+        for c, (st, sc, _) in enumerate(checks[1:], 1):
+            sc = np.array(sc)
+            better = sc.mean() < base.mean() * (1 - cfg.accept_margin) and (sc < base).mean() > 0.5
+            if better and sc.mean() < np.mean(checks[best][1]):
+                best = c
+        with torch.no_grad():
+            for k, v in checks[best][2].items():
+                deltas[k].copy_(v)
+        phase1 = {"held_out_images": len(hold_views), "checkpoints": [(st, float(np.mean(sc))) for st, sc, _ in checks],
+                  "chosen_step": checks[best][0]}
+    # phase 2: the Gaussians, with the transforms fixed, in the first model's frame
+    final = [transform(k).detach() for k in range(len(parts))]
+    final[0] = initial[0] if 0 not in moving else final[0]
+    params = [_params(transform_model(p, final[k])) for k, p in enumerate(parts)]
+    cams2 = [[final[i].apply_to_camera(c) for c in d.cameras] for i, d in enumerate(datasets)]
+    lr0 = {"means": cfg.lr_means * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
+           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
+    opts = [Adam(p, lr0) for p in params]
+    views = [(i, j) for i, d in enumerate(datasets) for j in range(len(d))]
+    order = []
     for step in range(1, cfg.iterations + 1):
         if not order:
             order = list(rng.permutation(len(views)))
         i, j = views[order.pop()]
-        Ts = {k: transform(k) for k in moving}
-        rows = [gaussians(k, Ts.get(k)) for k in range(len(parts))]
-        scene = {key: torch.cat([r[key].to(torch.float32) for r in rows]) for key in params[0]}
-        cam = (Ts[i].apply_to_camera(datasets[i].cameras[j], differentiable=True) if i in moving
-               else placed_cams[i][j])
-        rgb, _ = render_train(scene, cam, degree, bg)
-        gt = datasets[i].images[j]
-        loss = (1 - cfg.lambda_dssim) * (rgb - gt).abs().mean() + cfg.lambda_dssim * dssim_loss(rgb, gt)
+        scene = {key: torch.cat([p[key] for p in params]) for key in params[0]}
+        rgb, _ = render_train(scene, cams2[i][j], degree, bg)
+        loss = loss_of(rgb, datasets[i].images[j])
         loss.backward()
         f = math.exp(math.log(cfg.decay) * (step - 1) / max(1, cfg.iterations - 1))
         with torch.no_grad():
@@ -177,21 +278,17 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
                 opt.lrs["means"] = lr0["means"] * f
                 opt.step(p)
                 p["quats"].data /= p["quats"].data.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            for k in deltas:
-                opt_t.lrs[k] = cfg.lr_transform * f
-            opt_t.step(deltas)
         lv = float(loss.detach())
+        step_count += 1
         if step % cfg.log_every == 0 or step == 1 or step == cfg.iterations:
-            losses.append((step, lv))
+            losses.append((step_count, lv))
         bar.update(1)
         if callback is not None:
-            callback(step, lv)
+            callback(step_count, lv)
     bar.close()
     with torch.no_grad():
-        final = [transform(k).detach() if k in moving else initial[k] for k in range(len(parts))]
-        model = GaussianModel.concatenate([GaussianModel(**{key: v.detach() for key, v in
-                                                            gaussians(k, final[k] if k in moving else None).items()})
-                                           for k in range(len(parts))])
+        model = GaussianModel.concatenate([GaussianModel(**{key: v.detach() for key, v in p.items()}) for p in params])
     return FinetuneResult(model=model, transforms=final, initial_transforms=initial,
                           kept=[int(k.sum()) for k in keep], losses=losses, seconds=time.perf_counter() - t0,
-                          cpu_seconds=time.process_time() - c0, config={**asdict(cfg), "extent": extent})
+                          cpu_seconds=time.process_time() - c0,
+                          config={**asdict(cfg), "extent": extent, "phase1": phase1})
