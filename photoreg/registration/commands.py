@@ -92,8 +92,13 @@ def cmd_register(args) -> int:
     if result.success or (args.force and result.transform is not None):
         if not args.quiet:
             print(f"[photoreg] fusing ({mode}) {len(a)} + {len(b)} Gaussians", file=sys.stderr, flush=True)
-        fused = result.fuse(a, b, mode=mode, cameras=(cams_a, cams_b))
-        doc["fusion"] = fusion_summary(mode, [a, b], fused)
+        from ..geometry.sim3 import Sim3
+        from .fuse import fuse
+
+        both = [cams_a, cams_b] if cams_a and cams_b else None  # select fusion uses them when both are given
+        fused = fuse([a, b], [Sim3.identity(), result.transform], mode=mode,
+                     cameras=both if mode in ("select", "visibility") else None)
+        doc["fusion"] = {**fusion_summary(mode, [a, b], fused), "with_cameras": both is not None}
     _write_outputs(outdir, doc, fused)
     if args.report:
         from ..report import write_report
@@ -146,6 +151,7 @@ def cmd_finetune(args) -> int:
         if len(data) == 0:
             raise InputError(d, "no images with cameras in this folder")
     cfg = FinetuneConfig(iterations=args.iterations, refine_transforms=not args.fixed_transforms, seed=args.seed,
+                         transform_iterations=max(0, args.transform_iterations),
                          progress=not args.quiet)
     result = finetune(models, transforms, datasets, config=cfg)
 
@@ -327,10 +333,11 @@ def add_commands(sub) -> None:
     s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
     s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP)")
     s.add_argument("--cameras-b", help="cameras of the second model")
-    s.add_argument("--fuse", choices=["auto", "visibility", "concat", "resolve"], default="auto",
-                   help="visibility: drop the Gaussians the other model's cameras contradict (needs both models' "
-                        "cameras; the default when they are given); concat: stack both models (the default "
-                        "without cameras); resolve: per voxel, keep the model with the smaller Gaussians")
+    s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve"], default="auto",
+                   help="select (auto): keep, per region, the Gaussians of the model whose own renders explain it "
+                        "(at both models' cameras when given, else at chosen viewpoints); visibility: drop the "
+                        "Gaussians the other model's cameras contradict (needs both models' cameras); concat: stack "
+                        "both models; resolve: per voxel, keep the model with the smaller Gaussians")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
     s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
     s.add_argument("--retrieval", choices=["sift", "dinov2"])
@@ -349,7 +356,9 @@ def add_commands(sub) -> None:
     s.add_argument("--registration", help="registration.json of photoreg register: each model's transform into the "
                                           "first model's frame (without it, the models are already in one frame)")
     s.add_argument("-o", "--output", required=True, help="output directory (fused.ply, registration.json, cameras.json)")
-    s.add_argument("--iterations", type=int, default=500)
+    s.add_argument("--iterations", type=int, default=500, help="steps of the Gaussians (phase 2)")
+    s.add_argument("--transform-iterations", type=int, default=150,
+                   help="steps of the transforms alone before that (phase 1; 0: none)")
     s.add_argument("--width", type=int, default=200, help="image width in pixels (0: the cameras' own width)")
     s.add_argument("--fixed-transforms", action="store_true", help="keep the transforms, fine-tune only the Gaussians")
     s.add_argument("--seed", type=int, default=0)
