@@ -176,3 +176,22 @@ def test_select_drops_each_models_guesses_where_the_other_saw(painted):
     best = single[int(np.argmax([np.mean(s) for s in single]))]
     assert np.mean(sel) > np.mean(cat) + 3 and np.mean(sel) > np.mean(best) + 3, (sel, cat, best)
     assert min(np.array(sel) - np.array(best)) > -0.5
+
+
+def test_colour_affine_is_exact_in_the_render_and_is_recovered(painted):
+    """Closed form: with a black background a render is sum_i w_i c_i with sum_i w_i = alpha, so the
+    model whose colours are g c + b renders g rgb + b alpha; fitted back, (1/g, -b/g)."""
+    from photoreg.registration.harmonise import apply_colour_affine, fit_colour_affine
+    from photoreg.rendering import render
+
+    m, cam = painted["truth"], painted["test"][3]
+    g, b = [1.3, 0.8, 1.1], [-0.05, 0.04, 0.0]
+    moved = apply_colour_affine(m, g, b)
+    with torch.no_grad():
+        r0, r1 = render(m, cam, backend="numba"), render(moved, cam, backend="numba")
+    expect = r0.rgb * torch.tensor(g) + r0.alpha[..., None] * torch.tensor(b)
+    torch.testing.assert_close(r1.rgb, expect, atol=1e-5, rtol=1e-5)
+    fit = fit_colour_affine(moved, m, painted["test"])
+    np.testing.assert_allclose(fit["gain"], 1 / np.array(g), atol=5e-3)
+    np.testing.assert_allclose(fit["offset"], -np.array(b) / np.array(g), atol=5e-3)
+    assert fit["l1_after"] < 0.1 * fit["l1_before"]
