@@ -21,7 +21,7 @@ transforms, the Gaussians frozen as registered, inside a trust region (`trust_ro
 transforms. A few training images of every dataset (`holdout` of them) are held out of phase 1:
 the transforms of the checkpoint (the start included) that predicts them best are kept, and a
 moved one only when it predicts them better than the start by `accept_margin` (relative L1) on
-the mean and on more held-out images than it predicts worse; so the fine-tune never reports a transform that the
+the mean and on at least as many held-out images as it predicts worse; so the fine-tune never reports a transform that the
 held-out images say is worse than where it began. Phase 2 (`iterations` steps) then optimises
 the Gaussians on every image with those transforms fixed.
 """
@@ -244,9 +244,9 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
         best = 0
         for c, (st, sc, _) in enumerate(checks[1:], 1):
             sc = np.array(sc)
-            # better on the mean, and on more of the held-out images it changes than it makes worse
+            # better on the mean, and on at least as many held-out images as it makes worse
             # (an image that sees one model only does not change with that model's transform)
-            better = sc.mean() < base.mean() * (1 - cfg.accept_margin) and (sc < base).sum() > (sc > base).sum()
+            better = sc.mean() < base.mean() * (1 - cfg.accept_margin) and (sc < base).sum() >= (sc > base).sum()
             if better and sc.mean() < np.mean(checks[best][1]):
                 best = c
         with torch.no_grad():
