@@ -109,8 +109,8 @@ def test_visibility_fusion_is_equivariant_under_sim3(scene):
 
 def test_auto_mode_and_missing_cameras():
     assert fusion_mode("auto", ([1], [2])) == "select"
-    assert fusion_mode("auto", (None, [2])) == "select"
-    assert fusion_mode("auto", None) == "select"
+    assert fusion_mode("auto", (None, [2])) == "concat"
+    assert fusion_mode("auto", None) == "concat"
     assert fusion_mode("resolve", ([1], [2])) == "resolve"
     a = _wall(0, 1, 0.5, seed=0, n=20)
     with pytest.raises(ValueError, match="cameras"):

@@ -18,12 +18,12 @@ VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface r
 
 
 def fusion_mode(mode: str, cameras) -> str:
-    """"auto" -> "select" (registration/select.py): with every model's cameras when they came with
-    them, else from viewpoints chosen for each model (measured against the other modes:
-    benchmarks/results/fusion.md)."""
+    """"auto" -> "select" (registration/select.py) when every model came with cameras, else "concat":
+    select without cameras (viewpoints chosen for each model) beat concat by 3 dB on snowmiku but fell
+    0.1-0.4 dB below it on the demo rooms (benchmarks/results/fusion.md), so it is asked for by name."""
     if mode != "auto":
         return mode
-    return "select"
+    return "select" if cameras is not None and all(c for c in cameras) else "concat"
 
 
 def fusion_summary(mode: str, models: list[GaussianModel], fused: GaussianModel) -> dict:
