@@ -11,14 +11,18 @@ from ..geometry.sim3 import Sim3
 from ..geometry.transform import transform_model
 from ..model import GaussianModel
 
-FUSE_MODES = ("visibility", "concat", "resolve")
+FUSE_MODES = ("select", "visibility", "concat", "resolve")
 VISIBILITY_MARGIN = 0.1  # depth tolerance, relative (how it was chosen: BENCHMARKS.md, fusion modes)
 MAX_VISIBILITY_CAMERAS = 64  # per model, evenly spaced through its list
 VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface renders
 
 
 def fusion_mode(mode: str, cameras) -> str:
-    """"auto" -> "visibility" when every model came with cameras, else "concat"."""
+    """"auto" -> "visibility" when every model came with cameras, else "concat". "select"
+    (registration/select.py) is asked for by name: with cameras it was at least the better single
+    model on every row of benchmarks/results/fusion.md but one held-out view fell 0.65 dB below it,
+    and without cameras it fell 0.1-0.4 dB below concat on the demo rooms; it also costs 1-2 min
+    per pair of 20k-Gaussian models on a CPU."""
     if mode != "auto":
         return mode
     return "visibility" if cameras is not None and all(c for c in cameras) else "concat"
@@ -35,7 +39,7 @@ def common_sh_degree(models: list[GaussianModel]) -> int:
 
 def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "concat",
          cameras: list | None = None, voxel: float | None = None, margin: float = VISIBILITY_MARGIN,
-         backend: str = "auto") -> GaussianModel:
+         backend: str = "auto", info: dict | None = None) -> GaussianModel:
     """Transform models[i] by transforms[i] (into the first model's frame) and merge.
 
     mode="concat" stacks every Gaussian. mode="visibility" needs cameras[i], the cameras model i was
@@ -43,6 +47,10 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
     visibility_keep). mode="resolve" splits space into voxels and, where several
     models have Gaussians in a voxel, keeps only the model that reconstructed it at the finest scale
     (its Gaussians there are smallest: it saw that region closer or from more views).
+    mode="select" (registration/select.py) keeps, per region, the Gaussians of the model whose own
+    renders explain it: with cameras[i] given, at each model's cameras; without, at viewpoints chosen
+    for each model, trusting per pixel the model whose render is sharper. `info` (a dict) receives
+    what the selection measured.
     SH is truncated to the lowest degree among the models.
     """
     if mode not in FUSE_MODES:
@@ -54,6 +62,14 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
             raise ValueError("visibility fusion needs every model's cameras")
         placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         keep = visibility_keep(placed, placed_cams, margin=margin, backend=backend)
+        placed = [m.subset(k) for m, k in zip(placed, keep)]
+    if mode == "select" and len(placed) > 1:
+        from .select import select_keep
+
+        placed_cams = None
+        if cameras is not None and len(cameras) == len(models) and all(c for c in cameras):
+            placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
+        keep = select_keep(placed, placed_cams, backend=backend, info=info)
         placed = [m.subset(k) for m, k in zip(placed, keep)]
     if mode == "resolve" and len(placed) > 1:
         placed = _resolve_overlap(placed, voxel)

@@ -90,7 +90,7 @@ class RegistrationResult:
             raise ValueError("registration produced no transform")
         mode = fusion_mode(mode, cameras)
         return fuse([model_a, model_b], [Sim3.identity(), self.transform], mode=mode,
-                    cameras=list(cameras) if mode == "visibility" else None)
+                    cameras=list(cameras) if mode in ("visibility", "select") and cameras else None)
 
     def to_dict(self) -> dict:
         return {
