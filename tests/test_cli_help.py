@@ -64,7 +64,7 @@ def test_defaults_shown():
         assert flag in text, flag
     assert "(default: 0)" in text  # --seed
     assert "(default: 24)" in text  # n_views
-    assert "(default: 64,128,256)" in text  # refine_widths, from the dataclass
+    assert "(default: " + ",".join(map(str, RegistrationConfig().refine_widths)) + ")" in text  # from the dataclass
     assert "(default: None)" not in text
 
 
