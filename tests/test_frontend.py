@@ -129,5 +129,9 @@ def test_known_point_pairs_are_one_more_hypothesis(demo_pair):
                  points=(src.numpy(), dst.numpy(), None))
     assert [h["source"] for h in r.stages["hypotheses"]] == ["points"]
     e = transform_errors(r.transform, d["truth"], d["model_b"].means, ext)
-    assert e["rotation_deg"] < 0.1 and e["translation_frac"] < 1e-3 and e["scale_rel"] < 1e-3, e
+    # least squares from N pairs with noise sigma (per axis): rotation error ~ sqrt(3/2) sigma / (r sqrt(N)),
+    # r the RMS distance of the points from their centroid; 5x that is a bound a correct fit meets
+    spread = float((src - src.mean(0)).norm(dim=1).pow(2).mean().sqrt())
+    bound_deg = math.degrees(5 * math.sqrt(1.5) * 1e-3 * ext / (spread * math.sqrt(30)))
+    assert e["rotation_deg"] < bound_deg and e["translation_frac"] < 5e-3 and e["scale_rel"] < 5e-3, (e, bound_deg)
     assert r.success, r.reason

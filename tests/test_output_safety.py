@@ -287,7 +287,8 @@ def test_register_fuses_by_visibility_when_both_cameras_are_given(pair, tmp_path
     assert rc == 0, err
     doc = json.loads((out / "registration.json").read_text())
     fused = load_model(out / "fused.ply")
-    assert doc["fusion"] == {"mode": "visibility", "gaussians": [60, 60], "fused_gaussians": len(fused)}
+    assert doc["fusion"] == {"mode": "visibility", "gaussians": [60, 60], "fused_gaussians": len(fused),
+                             "with_cameras": True}
     from photoreg.io import read_cameras
 
     expect = fuse([load_model(a), load_model(b)], [Sim3.identity(), TRUTH], mode="visibility",

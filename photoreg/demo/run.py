@@ -86,7 +86,7 @@ def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> di
     save_model(d["model_b"], outdir / "model_b.ply")
     write_cameras_json(d["cams_a"], outdir / "cameras_a.json")
     write_cameras_json(d["cams_b"], outdir / "cameras_b.json")
-    doc = registration_json(["model_a.ply", "model_b.ply"], result)
+    doc = registration_json(["model_a.ply", "model_b.ply"], result, force=True)  # the demo shows its estimate
     if out["fused"] is not None:
         save_model(out["fused"], outdir / "fused.ply")
         mode = fusion_mode("auto", (d["cams_a"], d["cams_b"]))  # as result.fuse chose it

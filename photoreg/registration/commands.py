@@ -10,15 +10,20 @@ from pathlib import Path
 from ..errors import InputError, RegistrationFailed
 
 
-def registration_json(files: list[str], result) -> dict:
-    """One entry per input model: its file and the matrix into the first model's frame."""
+def registration_json(files: list[str], result, force: bool = False) -> dict:
+    """One entry per input model: its file and the matrix into the first model's frame. A failed
+    registration's estimate is not a matrix to reuse: it is kept as "rejected_estimate" (and as the
+    matrix only with --force, which fuses with it)."""
     from ..geometry.sim3 import Sim3
 
     models = [{"file": files[0], **Sim3.identity().to_dict()}]
-    models.append({"file": files[1], **(result.transform.to_dict() if result.transform is not None else
+    usable = result.transform is not None and (result.success or force)
+    models.append({"file": files[1], **(result.transform.to_dict() if usable else
                                         {"matrix": None, "scale": None, "rotation": None, "translation": None})})
     body = result.to_dict()
     body.pop("transform")
+    if result.transform is not None and not result.success:
+        body["rejected_estimate"] = result.transform.to_dict()
     return {"models": models, **body}
 
 
@@ -201,7 +206,7 @@ def cmd_register(args) -> int:
     if mode == "visibility" and not (cams_a and cams_b):
         raise InputError(None, "--fuse visibility needs --cameras-a and --cameras-b (the cameras each model was built from)")
     result = register(a, b, cams_a, cams_b, config=config, points=points)
-    doc = registration_json([Path(p).name for p in args.models], result)
+    doc = registration_json([Path(p).name for p in args.models], result, force=args.force)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in args.models)
     for entry, check in zip(doc["models"], checks):
         entry["input_check"] = check.to_dict()
