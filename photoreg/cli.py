@@ -84,6 +84,19 @@ def load_registration_transforms(path) -> tuple[list, list]:
     return files, transforms
 
 
+def registration_transforms_for(path, models) -> list:
+    """The Sim3 of each of `models` (paths, in the order given) from a registration.json, which must
+    list the same number of models in the same order (by file name)."""
+    files, transforms = load_registration_transforms(path)
+    if len(transforms) != len(models):
+        raise InputError(path, f"has {len(transforms)} models but {len(models)} were given")
+    for f, p in zip(files, models):
+        if f and Path(f).name != Path(p).name:
+            raise InputError(path, f"lists {Path(f).name} where {Path(p).name} was given "
+                                   "(give the models in registration.json's order)")
+    return transforms
+
+
 def _print(args, text: str, payload=None):
     if getattr(args, "json", False):
         print(json.dumps(payload if payload is not None else {"message": text}, indent=2))

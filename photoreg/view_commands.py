@@ -10,7 +10,7 @@ from .errors import InputError
 
 
 def cmd_view(args) -> int:
-    from .cli import check_output, load_registration_transforms
+    from .cli import check_output, registration_transforms_for
     from .geometry.sim3 import Sim3
     from .io import load_model, read_cameras
     from .io.safe import atomic_write_text
@@ -24,13 +24,7 @@ def cmd_view(args) -> int:
     transforms = [Sim3.identity()] * len(args.models)
     fused_path = Path(args.fused) if args.fused else None
     if args.registration:
-        files, transforms = load_registration_transforms(args.registration)
-        if len(transforms) != len(args.models):
-            raise InputError(args.registration, f"has {len(transforms)} models but {len(args.models)} were given")
-        for f, p in zip(files, args.models):
-            if f and Path(f).name != Path(p).name:
-                raise InputError(args.registration, f"lists {Path(f).name} where {Path(p).name} was given "
-                                                    "(give the models in registration.json's order)")
+        transforms = registration_transforms_for(args.registration, args.models)
         guess = Path(args.registration).parent / "fused.ply"
         if fused_path is None and guess.is_file():
             fused_path = guess

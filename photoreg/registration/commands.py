@@ -236,7 +236,7 @@ def cmd_register(args) -> int:
 
 
 def cmd_finetune(args) -> int:
-    from ..cli import load_registration_transforms
+    from ..cli import registration_transforms_for
     from ..geometry.sim3 import Sim3
     from ..io import write_cameras_json
     from ..training.data import load_training_data
@@ -253,13 +253,7 @@ def cmd_finetune(args) -> int:
                                "in the same order)")
     transforms = [Sim3.identity()] * len(args.models)
     if args.registration:
-        files, transforms = load_registration_transforms(args.registration)
-        if len(transforms) != len(args.models):
-            raise InputError(args.registration, f"has {len(transforms)} models but {len(args.models)} were given")
-        for f, p in zip(files, args.models):
-            if f and Path(f).name != Path(p).name:
-                raise InputError(args.registration, f"lists {Path(f).name} where {Path(p).name} was given "
-                                                    "(give the models in registration.json's order)")
+        transforms = registration_transforms_for(args.registration, args.models)
     for d in args.data:
         if not Path(d).is_dir():
             raise InputError(d, "not a folder")
