@@ -162,12 +162,6 @@ def crop(model, sphere):
     return model.subset(inside) if int(inside.sum()) >= 16 else model
 
 
-def auto_cameras(model, n: int = 24, width: int = 256, height: int = 192, fov_deg: float = 70.0, seed: int = 0,
-                 backend: str = "auto"):
-    """Viewpoints for a model that came without cameras (see choose_viewpoints; no crop)."""
-    return choose_viewpoints(model, n, width, height, fov_deg, seed, backend=backend)[0]
-
-
 def render_views(model, cameras, *, backend: str = "auto", near: float = 0.01, bar=None) -> list[View]:
     import torch
 
