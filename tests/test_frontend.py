@@ -159,3 +159,52 @@ def test_a_refinement_that_verifies_worse_than_its_start_is_not_kept(monkeypatch
     assert r.stages["refine"]["verify_refined"] < (1 - pipeline.REFINED_WORSE) * r.evidence["verify_score"]
     np.testing.assert_allclose(r.transform.matrix().numpy(), np.asarray(start), atol=1e-9)
     assert r.evidence["coarse_refined_deg"] > 7.9  # the stability term still sees how far it wanted to go
+
+
+def test_a_model_against_itself_agrees_on_every_covisible_pixel_of_the_overlap_views(demo_pair):
+    """Closed form: B = A moved by G and T = G^-1 render the same images, so every pixel both render
+    agrees (depth and colour weights exp(0) = 1, up to rendering rounding)."""
+    from photoreg.registration.verify import verify_on_overlap
+
+    d = demo_pair
+    a = d["model_a"]
+    G = Sim3(torch.tensor(0.4), rotvec_to_matrix(torch.tensor([1.0, -0.5, 2.0], dtype=torch.float64)),
+             torch.tensor([3.0, 1.0, -2.0], dtype=torch.float64))
+    v = verify_on_overlap(a, G.apply_to_model(a), G.inverse(), d["cams_a"], [G.apply_to_camera(c) for c in d["cams_a"]],
+                          extent=float(d["meta"]["extent"]))
+    assert len(v.cameras) > 0
+    assert v.surface_agreement > 0.98 and v.covisible > 0.9
+
+
+def test_the_overlap_views_look_at_the_overlap_and_a_transform_without_one_has_none():
+    """Two halves of a textured plane (x in [0, 10], shared x in [4, 6]): of a camera aimed at the
+    shared strip and one aimed at x = 1 (its frustum ends at x ~ 1.6), the first ranks first and the
+    second, seeing none of the overlap, is left out; a transform that moves B far away leaves none."""
+    from photoreg.camera import Camera
+    from photoreg.geometry.sh import C0
+    from photoreg.registration.verify import overlap_cameras, verify_on_overlap
+
+    g = np.random.default_rng(0)
+    n = 6000
+    p = np.stack([g.uniform(0, 10, n), g.uniform(-1, 1, n), np.zeros(n)], 1)
+    q = torch.zeros(n, 4)
+    q[:, 0] = 1
+    ls = torch.log(torch.tensor([[0.06, 0.06, 0.005]])).expand(n, 3).clone()
+    col = torch.tensor(g.uniform(0.1, 0.9, (n, 1)) * np.ones((1, 3)), dtype=torch.float32)
+    plane = GaussianModel(torch.tensor(p, dtype=torch.float32), q, ls, torch.full((n,), 4.0),
+                          ((col - 0.5) / C0)[:, None, :])
+    x = plane.means[:, 0]
+    a, b = plane.subset(torch.nonzero(x <= 6).squeeze(1)), plane.subset(torch.nonzero(x >= 4).squeeze(1))
+
+    def looking_at(cx):
+        return Camera.look_at((cx, 0.0, -3.0), (cx, 0.0, 0.0), up=(0.0, -1.0, 0.0), fov_deg=20, width=64, height=48)
+
+    at_shared, at_only_a = looking_at(5.0), looking_at(1.0)
+    cams = overlap_cameras(a, b, Sim3.identity(), [at_only_a, at_shared], [], extent=10.0, k=2)
+    assert cams == [at_shared]
+    v = verify_on_overlap(a, b, Sim3.identity(), [at_only_a, at_shared], [], extent=10.0)
+    assert v.surface_agreement > 0.98  # the same Gaussians, the same images
+    far = Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+               torch.tensor([1000.0, 0.0, 0.0], dtype=torch.float64))
+    assert overlap_cameras(a, b, far, [at_only_a, at_shared], [], extent=10.0) == []
+    assert verify_on_overlap(a, b, far, [at_only_a, at_shared], [], extent=10.0).surface_agreement == 0.0

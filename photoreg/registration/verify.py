@@ -40,10 +40,11 @@ class Verified:
     points: np.ndarray | None = None
     cameras: list = field(default_factory=list)
     per_view: list = field(default_factory=list)
+    surface_agreement: float = 0.0  # agreeing pixels / pixels both render, averaged over views
 
     def to_dict(self) -> dict:
         return {"score": self.score, "covisible": self.covisible, "depth_agreement": self.depth_agreement,
-                "colour_agreement": self.colour_agreement}
+                "colour_agreement": self.colour_agreement, "surface_agreement": self.surface_agreement}
 
 
 def _spread(cams: list[Camera], k: int) -> list[Camera]:
@@ -75,7 +76,7 @@ def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list
     cams = [c.resized(width) for c in _spread(cams_a, half)]
     cams += [T.apply_to_camera(c).resized(width) for c in _spread(cams_b, half)]
     per_view, pts = [], []
-    tot_agree = tot_cov = tot_d = tot_c = 0.0
+    tot_agree = tot_cov = tot_d = tot_c = tot_s = 0.0
     with torch.no_grad():
         for cam in cams:
             ra = render(a, cam, backend=backend, near=near)
@@ -97,6 +98,7 @@ def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list
             nb = max(float(both.sum()), 1.0)
             tot_d += float(wd.sum()) / nb
             tot_c += float(wc.sum()) / nb
+            tot_s += float(agree.sum()) / nb
             if agree.sum() > 0:
                 vv, uu = np.nonzero(agree > 0.5)
                 if len(uu):
@@ -106,7 +108,44 @@ def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list
     order = np.argsort([-v["score"] for v in per_view], kind="stable")
     centroid = np.concatenate(pts).mean(0) if pts else None
     return Verified(tot_agree / n, tot_cov / n, tot_d / n, tot_c / n, centroid,
-                    [cams[i] for i in order], [per_view[i] for i in order])
+                    [cams[i] for i in order], [per_view[i] for i in order], tot_s / n)
+
+
+OVERLAP_RADIUS = 0.02  # of A's extent: an A Gaussian within this of a T(B) Gaussian is in the overlap
+
+
+def overlap_cameras(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list[Camera],
+                    cams_b: list[Camera], *, extent: float, k: int = 12, near: float = 1e-3,
+                    max_gaussians: int = 200_000) -> list[Camera]:
+    """Of A's cameras and B's moved by T, the k (A's frame) whose frustums hold most of the overlap
+    under T: A's Gaussians within OVERLAP_RADIUS * extent of a T(B) Gaussian. [] when there is none."""
+    from scipy.spatial import cKDTree
+
+    from ..rendering.projection import frustum_cull
+
+    am = _subsample(model_a, max_gaussians).means.detach().double()
+    bt = T.apply(_subsample(model_b, max_gaussians).means.detach().double()).numpy()
+    d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent)
+    shared = am[torch.as_tensor(np.isfinite(d))]
+    if len(shared) == 0:
+        return []
+    cams = list(cams_a) + [T.apply_to_camera(c) for c in cams_b]
+    counts = np.array([int(frustum_cull(shared, c, near).numel()) for c in cams])
+    order = np.argsort(-counts, kind="stable")[:k]
+    return [cams[i] for i in order if counts[i] > 0]
+
+
+def verify_on_overlap(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list[Camera],
+                      cams_b: list[Camera], *, extent: float, width: int = 64, n_views: int = 12,
+                      backend: str = "auto", near: float = 1e-3) -> Verified:
+    """verify() at the viewpoints that look at the overlap under T (overlap_cameras): at a small
+    overlap most pixels of a model's own views show what the other never saw, which dilutes score;
+    its surface_agreement (agreeing / covisible pixels) here does not depend on how large the
+    overlap is. A zero Verified when T leaves no overlap."""
+    cams = overlap_cameras(model_a, model_b, T, cams_a, cams_b, extent=extent, k=n_views, near=near)
+    if not cams:
+        return Verified(0.0, 0.0, 0.0, 0.0)
+    return verify(model_a, model_b, T, cams, [], width=width, n_views=2 * len(cams), backend=backend, near=near)
 
 
 def same_transform(T1: Sim3, T2: Sim3, points: torch.Tensor, extent: float, *, deg: float = 2.0,
