@@ -73,7 +73,7 @@ def confidence(score: float, failure: float = FAILURE_SCORE, confident: float = 
 def _neighbourhood_blocks(c: Cloud, centres: np.ndarray, cn: np.ndarray, k: int) -> tuple:
     """Per-keypoint blocks over its k nearest cloud points (see module docstring)."""
     k = min(k, len(c) - 1)
-    dist, j = c.tree.query(centres, k=k + 1)
+    dist, j = c.tree.query(centres, k=k + 1, workers=-1)
     stride = max(1, k // 96)  # large neighbourhoods: every stride-th neighbour is enough for histograms
     dist, j = dist[:, 1::stride], j[:, 1::stride]  # drop the point itself
     k = dist.shape[1]

@@ -74,7 +74,7 @@ def _nn_spacing(p: np.ndarray) -> float:
         return 1.0
     if len(p) > 20000:
         p = p[np.random.default_rng(0).choice(len(p), 20000, replace=False)]
-    d, _ = cKDTree(p).query(p, k=2)
+    d, _ = cKDTree(p).query(p, k=2, workers=-1)
     u = float(np.median(d[:, 1]))
     return u if u > 0 else 1.0
 
@@ -112,7 +112,7 @@ def smooth_along_normals(p: np.ndarray, n: np.ndarray, k: int) -> np.ndarray:
     """Move each point along its own normal onto the mean of its k nearest neighbours (a plane fit
     with the Gaussian's normal): divides position noise across the surface by ~sqrt(k), keeps the
     in-plane positions, and commutes with any similarity transform."""
-    _, j = cKDTree(p).query(p, k=k)
+    _, j = cKDTree(p).query(p, k=k, workers=-1)
     off = np.einsum("ij,ij->i", p[j].mean(1) - p, n)
     return p + off[:, None] * n
 
@@ -130,11 +130,11 @@ def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, unit, thr, normal_co
     the neighbour is searched in (position / unit, colour * colour_scale) space (dst_tree is then 6D)."""
     if colour_scale > 0:
         qry = np.concatenate([src_pts / unit, src_c * colour_scale], 1)
-        _, j = dst_tree.query(qry)
+        _, j = dst_tree.query(qry, workers=-1)
         d = np.linalg.norm(dst_pts[j] - src_pts, axis=1)
         d[d > thr] = np.inf
     else:
-        d, j = dst_tree.query(src_pts, distance_upper_bound=thr)
+        d, j = dst_tree.query(src_pts, distance_upper_bound=thr, workers=-1)
     ok = np.flatnonzero(np.isfinite(d))
     cos = np.abs(np.einsum("ij,ij->i", src_n[ok], dst_n[j[ok]]))
     ok = ok[cos >= normal_cos]
@@ -234,7 +234,7 @@ def overlap_score(a: Cloud, b: Cloud, T: Sim3, *, units: float = 3.0, normal_cos
     def side(sp, sn, sc, dp, dn, dc):
         idx = np.arange(len(sp)) if len(sp) <= max_points else rng.choice(len(sp), max_points, replace=False)
         tree = cKDTree(np.concatenate([dp / u, dc * cw], 1))
-        _, j = tree.query(np.concatenate([sp[idx] / u, sc[idx] * cw], 1))
+        _, j = tree.query(np.concatenate([sp[idx] / u, sc[idx] * cw], 1), workers=-1)
         d = np.linalg.norm(dp[j] - sp[idx], axis=1)
         inl = (d <= units * u) & (np.abs(np.einsum("ij,ij->i", sn[idx], dn[j])) >= normal_cos)
         if colour_tol is not None:

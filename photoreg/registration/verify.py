@@ -125,7 +125,8 @@ def overlap_cameras(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cam
 
     am = _subsample(model_a, max_gaussians).means.detach().double()
     bt = T.apply(_subsample(model_b, max_gaussians).means.detach().double()).numpy()
-    d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent)
+    d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent,
+                          workers=-1)
     shared = am[torch.as_tensor(np.isfinite(d))]
     if len(shared) == 0:
         return []
