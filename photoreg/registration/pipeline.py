@@ -199,18 +199,11 @@ REFINED_WORSE = 0.05
 # registration shows); chosen on the tuning split of benchmarks/wild.py and the demo (see wild.md).
 CONFIDENCE_TERMS = {
     # share of the pixels either model renders where A and T(B) show the same surface (verify.py)
-    # or, at the views of the overlap (verify_on_overlap), the share of covisible pixels that agree:
-    # the whole views dilute a small overlap (wild.py tune split: true pairs at overlap 0.15 had
-    # 0.022-0.032 there, negatives 0.012-0.016; on the overlap 0.10-0.18 against 0.02-0.066)
-    "agreement": lambda e: max((e.get("verify_final", 0.0) - 0.02) / 0.10,
-                               (e.get("overlap_agreement", 0.0) - 0.07) / 0.08),
+    "agreement": lambda e: (e.get("verify_final", 0.0) - 0.02) / 0.10,
     # how much better the best answer verifies than the best different one
     # (a part against its own mirror image verified at 0.087, as well as true pairs, but with a margin
-    # of 0.015; true pairs at overlap >= 0.3 had 0.03-0.11: tune split of wild.py); or how many times
-    # better it agrees on the overlap (true pairs 1.8-7.7x their runner-up, tune split; a runner-up
-    # counts as at least 0.05, so that a weak answer alone, as on negatives, shows no margin)
-    "margin": lambda e: max((e.get("verify_margin", 0.0) - 0.015) / 0.04,
-                            e.get("overlap_agreement", 0.0) / max(e.get("overlap_runner_up", 0.0), 0.05) - 1.2),
+    # of 0.015; true pairs at overlap >= 0.3 had 0.03-0.11: tune split of wild.py)
+    "margin": lambda e: (e.get("verify_margin", 0.0) - 0.015) / 0.04,
     "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
     "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
     # refinement stayed near the verified hypothesis (a wrong start wanders off)
@@ -461,7 +454,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         stages["refine"]["kept"] = True
     evidence["verify_final"] = float(final_v.score)
     stages["verify"]["final"] = final_v.to_dict()
-    # the same test at the viewpoints that look at the overlap, for the answer and its runner-up
+    # the same test at the viewpoints that look at the overlap, for the answer and its runner-up:
+    # recorded, not used by the confidence (as a term it let a held-out negative through, wild.md)
     t0 = time.perf_counter()
     okw = dict(extent=extent_a, width=config.verify_width, n_views=config.verify_views, backend=config.backend,
                near=near_a)
