@@ -184,6 +184,25 @@ def _sim3_of(d: dict) -> Sim3:
     return Sim3(s, M[:3, :3] / s, M[:3, 3])
 
 
+def overlap_evidence(a, b, ca, cb, r, config) -> dict:
+    """The answer and its best different runner-up verified at the views of their overlap
+    (verify.verify_on_overlap), at the viewpoints register() used: recorded so that a confidence
+    term built on it can be rescored on every row (not used by the confidence: wild.md)."""
+    from photoreg.registration.pipeline import _cameras_for
+    from photoreg.registration.verify import first_different, verify_on_overlap
+    from photoreg.registration.views import robust_bounds
+
+    ext = robust_bounds(a)[1]
+    cams_a, cams_b = _cameras_for(a, ca, config, "A")[0], _cameras_for(b, cb, config, "B")[0]
+    kw = dict(extent=ext, width=config.verify_width, n_views=config.verify_views, backend=config.backend,
+              near=1e-3 * ext)
+    hyps = [_sim3_of(h["transform"]) for h in r.stages["hypotheses"]]
+    k = first_different(hyps[0], hyps[1:], b.means, ext)
+    runner = verify_on_overlap(a, b, hyps[1 + k], cams_a, cams_b, **kw).surface_agreement if k is not None else 0.0
+    return {"overlap_agreement": float(verify_on_overlap(a, b, r.transform, cams_a, cams_b, **kw).surface_agreement),
+            "overlap_runner_up": float(runner)}
+
+
 def run_case(case: dict, config) -> dict:
     from photoreg.registration.pipeline import register
 
@@ -205,6 +224,8 @@ def run_case(case: dict, config) -> dict:
     hyps = r.stages.get("hypotheses", [])
     out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"]}
                          for h in hyps]
+    if r.transform is not None:
+        out["evidence"].update(overlap_evidence(a, b, ca, cb, r, config))
     if truth is not None:
         ext = robust_extent(a.means)
         out["errors"] = errors(r.transform, truth, b.means, ext)

@@ -25,7 +25,7 @@ from ..fusion.fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
 from .hypotheses import Hypothesis
-from .verify import rank_hypotheses, same_transform, verify, verify_on_overlap
+from .verify import rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
 
 
@@ -454,20 +454,6 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         stages["refine"]["kept"] = True
     evidence["verify_final"] = float(final_v.score)
     stages["verify"]["final"] = final_v.to_dict()
-    # the same test at the viewpoints that look at the overlap, for the answer and its runner-up:
-    # recorded, not used by the confidence (as a term it let a held-out negative through, wild.md)
-    t0 = time.perf_counter()
-    okw = dict(extent=extent_a, width=config.verify_width, n_views=config.verify_views, backend=config.backend,
-               near=near_a)
-    on_overlap = verify_on_overlap(model_a, model_b, T_final, cams_a, cams_b, **okw)
-    runner = next((h for h, _ in ranked[1:] if not same_transform(best.transform, h.transform, model_b.means,
-                                                                   extent_a)), None)
-    runner_on_overlap = verify_on_overlap(model_a, model_b, runner.transform, cams_a, cams_b, **okw) if runner else None
-    evidence["overlap_agreement"] = float(on_overlap.surface_agreement)
-    evidence["overlap_runner_up"] = float(runner_on_overlap.surface_agreement) if runner_on_overlap else 0.0
-    stages["verify"]["on_overlap"] = on_overlap.to_dict()
-    stages["verify"]["runner_up_on_overlap"] = runner_on_overlap.to_dict() if runner_on_overlap else None
-    timings["verify"] += time.perf_counter() - t0
     conf, weakest = confidence_from(evidence)
     # (needs a view-free generator: B's mirror image has no cameras of its own)
     if config.min_confidence <= conf < config.chirality_below and any(g != "keypoints" for g in config.generators):

@@ -175,6 +175,11 @@ def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: f
     if not verified:
         return [], 0.0
     best_h, best_v = verified[0]
-    runner = next((v.score for h, v in verified[1:]
-                   if not same_transform(best_h.transform, h.transform, model_b.means, extent_a)), 0.0)
+    k = first_different(best_h.transform, [h.transform for h, _ in verified[1:]], model_b.means, extent_a)
+    runner = verified[1 + k][1].score if k is not None else 0.0
     return verified, best_v.score - runner
+
+
+def first_different(T: Sim3, others: list[Sim3], points: torch.Tensor, extent: float) -> int | None:
+    """Index of the first of `others` that is a different answer from T (same_transform), or None."""
+    return next((k for k, U in enumerate(others) if not same_transform(T, U, points, extent)), None)
