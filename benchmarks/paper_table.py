@@ -65,6 +65,8 @@ REAL = {
     # width, iterations, max Gaussians of the trained models
     "snowmiku_plush": dict(width=128, iterations=700, max_gaussians=15000),
     "fox": dict(width=112, iterations=700, max_gaussians=15000),
+    # a reflective museum object in a room (COLMAP cameras); not in the default --scenes
+    "mold_gold_cape": dict(width=128, iterations=700, max_gaussians=15000),
 }
 SPLITS = {"moderate": (0.55, 0.25), "low": (0.55, 0.45)}  # A = [0, a], B = [b, 1] of the azimuth range
 

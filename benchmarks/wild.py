@@ -20,7 +20,9 @@ Negatives: parts of two different models; two disjoint parts of one model (a gap
 cuts); a part against its own mirror image (moved by a random Sim(3)).
 
 Tuning and hold-out: parameters (confidence terms, verifier tolerances, viewpoint scores) were chosen on
-the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout". Both are reported.
+the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout" (yashica, leica seeds
+5-9, demo seeds 3-4, the trained pairs). Both are reported; wild.md says which hold-out rows had been
+seen before a choice was made.
 A registration counts as a success when photoreg reports success and it is within 2 deg / 2 % / 2 % of
 the truth (a reported success outside that is a *wrong success*); on a negative any reported success
 is a false success.
@@ -324,6 +326,9 @@ def rescore(rows):
     thr = RegistrationConfig().min_confidence
     for r in rows:
         if r.get("evidence") and "verify_final" in r["evidence"]:
+            if "verify_null" not in r["evidence"]:  # rows run before register() recorded it: the same median
+                v = [h["verified"] for h in r.get("hypotheses", [])]  # (stored best first, as ranked)
+                r["evidence"]["verify_null"] = float(np.median(v[1:])) if len(v) > 1 else 0.0
             r["confidence"], weakest = confidence_from(r["evidence"])
             r["reported_success"] = r["confidence"] >= thr
             r["reason"] = "ok" if r["reported_success"] else f"low confidence {r['confidence']:.2f} ({weakest})"
@@ -350,7 +355,7 @@ def main(argv=None):
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kinds", default="wild,demo,negative,trained")
-    ap.add_argument("--seeds", type=int, default=5, help="seeds per source and overlap (tune: leica 0-4)")
+    ap.add_argument("--seeds", type=int, default=10, help="seeds per source and overlap (tune: leica 0-4)")
     ap.add_argument("--demo-holdout", type=int, default=2, help="demo seeds after the 3 tuning ones")
     ap.add_argument("--overlaps", default="0.15,0.3,0.5")
     ap.add_argument("--trained-scenes", default="snowmiku_plush,fox")

@@ -109,6 +109,19 @@ class GaussianModel:
             extras={k: v[np_index] for k, v in self.extras.items()},
         )
 
+    def most_visible(self, k: int) -> "GaussianModel":
+        """The k Gaussians that cover most of a render (opacity x area of the two largest axes), in
+        their original order; the model itself when it has at most k. The small faint ones left out
+        barely change a render at the resolutions registration and fusion compare at."""
+        if len(self) <= k:
+            return self
+        with torch.no_grad():
+            ls = self.log_scales.detach().to(torch.float64)
+            score = torch.nn.functional.logsigmoid(self.opacity_logits.detach().to(torch.float64)) \
+                + ls.sum(1) - ls.min(1).values
+            keep = torch.topk(score, k, sorted=False).indices.sort().values
+        return self.subset(keep)
+
     def with_sh_degree(self, degree: int) -> "GaussianModel":
         """Truncate (or zero-pad) the SH coefficients to `degree`."""
         k = num_sh_coeffs(degree)

@@ -208,3 +208,31 @@ def test_the_overlap_views_look_at_the_overlap_and_a_transform_without_one_has_n
                torch.tensor([1000.0, 0.0, 0.0], dtype=torch.float64))
     assert overlap_cameras(a, b, far, [at_only_a, at_shared], [], extent=10.0) == []
     assert verify_on_overlap(a, b, far, [at_only_a, at_shared], [], extent=10.0).surface_agreement == 0.0
+
+
+def test_confidence_is_measured_against_the_pairs_own_chance_level():
+    """The agreement and margin terms compare the answer with what the wrong hypotheses verify at on
+    the same pair (pipeline._chance), so a pair whose every verify score is lower by one factor (a
+    darker or plainer object fills fewer agreeing pixels for every hypothesis alike) gets the same
+    terms, as long as the scores stay above the absolute floors; an answer no better than chance
+    gets nothing from either, however high its score."""
+    from photoreg.registration.pipeline import CONFIDENCE_TERMS, confidence_from
+
+    def evidence(final, null, runner_up):
+        return {"verify_final": final, "verify_score": final, "verify_margin": final - runner_up,
+                "verify_null": null, "overlap_fraction": 0.3, "residual_ratio": 0.4, "coarse_refined_deg": 0.2,
+                "coarse_refined_scale": 0.001}
+
+    def terms(e):
+        return {k: float(np.clip(CONFIDENCE_TERMS[k](e), 0, 1)) for k in ("agreement", "margin")}
+
+    # small margins: the ratio route decides; the absolute floors are met at both levels
+    low, high = evidence(0.045, 0.015, 0.025), evidence(0.09, 0.03, 0.05)
+    assert terms(low)["margin"] == pytest.approx(terms(high)["margin"], abs=1e-9)
+    assert terms(low)["agreement"] == pytest.approx(terms(high)["agreement"], abs=1e-9)
+    assert 0 < terms(low)["agreement"] < 1 and 0 < terms(low)["margin"] < 1
+    assert confidence_from(low)[0] == pytest.approx(confidence_from(high)[0], abs=1e-9)
+    # at chance: the answer verifies like the wrong hypotheses and hardly better than the runner-up
+    at_chance = evidence(0.30, 0.29, 0.295)
+    assert terms(at_chance)["agreement"] == 0.0 and terms(at_chance)["margin"] == 0.0
+    assert confidence_from(at_chance)[0] <= 0.25

@@ -107,6 +107,38 @@ def test_visibility_fusion_is_equivariant_under_sim3(scene):
     torch.testing.assert_close(fused.means, expect, atol=1e-4, rtol=1e-4)
 
 
+def test_surface_renders_use_the_most_visible_gaussians(scene, monkeypatch):
+    # faint specks added to both models, the surface-render budget set to B's original count: every
+    # surface render gets at most that many Gaussians, B's are exactly its original ones
+    # (most_visible keeps their order), so each of B's original Gaussians gets the decision it got
+    # without the specks; the specks themselves are judged like any other Gaussian
+    import photoreg.fusion.visibility as vis
+    import photoreg.rendering as rendering
+
+    g = np.random.default_rng(5)
+    specks = [_model(g.uniform([-2, -1, -0.02], [2, 1, 0.02], (3000, 3)), np.log(np.full((3000, 3), 0.002)), 0.5)
+              for _ in range(2)]
+    for s in specks:
+        s.opacity_logits.fill_(-6.0)
+    a = GaussianModel.concatenate([scene["a"], specks[0]])
+    b = GaussianModel.concatenate([scene["b"], specks[1]])
+    torch.testing.assert_close(b.most_visible(len(scene["b"])).means, scene["b"].means)
+    sizes, real = [], rendering.render
+
+    def spy(model, *args, **kw):
+        sizes.append(len(model))
+        return real(model, *args, **kw)
+
+    monkeypatch.setattr(rendering, "render", spy)
+    monkeypatch.setattr(vis, "VISIBILITY_GAUSSIANS", len(scene["b"]))
+    keep_a, keep_b = visibility_keep([a, b], [scene["cams_a"], scene["cams_b"]], backend="torch")
+    assert len(sizes) == len(scene["cams_a"]) + len(scene["cams_b"]) and max(sizes) == len(scene["b"])
+    np.testing.assert_array_equal(keep_b.numpy()[:len(scene["b"])], scene["keep"][1])
+    # A's budget also takes its 60 largest specks, which barely move its surface
+    assert (keep_a.numpy()[:len(scene["a"])] == scene["keep"][0]).mean() > 0.99
+    assert keep_a.numpy()[len(scene["a"]):].mean() > 0.5  # specks on A's own wall stay
+
+
 def test_auto_mode_and_missing_cameras():
     assert fusion_mode("auto", ([1], [2])) == "visibility"  # select is asked for by name (fuse.fusion_mode)
     assert fusion_mode("auto", (None, [2])) == "concat"

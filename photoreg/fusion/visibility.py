@@ -11,6 +11,9 @@ from ..model import GaussianModel
 VISIBILITY_MARGIN = 0.1  # depth tolerance, relative (how it was chosen: BENCHMARKS.md, fusion modes)
 MAX_VISIBILITY_CAMERAS = 64  # per model, evenly spaced through its list
 VISIBILITY_WIDTH = 256  # the cameras are resized down to this for the surface renders
+# the surface renders use each model's most visible Gaussians (GaussianModel.most_visible): at 256 px
+# the rest barely move depth or alpha, and a 2 x 1M pair's 48 renders took 15 of its 19 s of fusion
+VISIBILITY_GAUSSIANS = 200_000
 
 
 def surface_votes(means: torch.Tensor, sizes: torch.Tensor, surfaces: list, margin: float):
@@ -55,11 +58,12 @@ def visibility_keep(models: list[GaussianModel], cameras: list[list], *, margin:
     surfaces = []
     for model, cams in zip(models, cameras):
         step = max(1, math.ceil(len(cams) / MAX_VISIBILITY_CAMERAS))
+        shown = model.most_visible(VISIBILITY_GAUSSIANS)
         views = []
         for cam in cams[::step]:
             cam = cam.resized(min(VISIBILITY_WIDTH, cam.width))
             with torch.no_grad():
-                out = render(model, cam, backend=backend)
+                out = render(shown, cam, backend=backend)
             views.append((cam, out.depth.double(), out.alpha.double()))
         surfaces.append(views)
     keep = []

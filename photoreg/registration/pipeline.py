@@ -54,7 +54,9 @@ class RegistrationConfig:
     # below this confidence, also register B's mirror image: where it fits A as well as B, the evidence
     # cannot tell the object from its mirror image and registration fails (0: never)
     chirality_below: float = 0.9
-    max_gaussians: int = 1_000_000  # larger models are estimated on their most visible Gaussians (0: all)
+    # larger models are estimated on their most visible Gaussians (0: all): a 2 x 1M pair estimated on
+    # 150k each registered to 0.043 deg in 40 s (speed.md), the demo and 100k pairs are below it
+    max_gaussians: int = 150_000
     backend: str = "auto"
     seed: int = 0
     progress: bool = False
@@ -130,13 +132,8 @@ def _for_estimation(model: GaussianModel, name: str, config: RegistrationConfig)
 
     model, check = clean_model(model, name, min_gaussians=MIN_REGISTER_GAUSSIANS)
     info = check.to_dict()
-    if config.max_gaussians and len(model) > config.max_gaussians:
-        with torch.no_grad():
-            ls = model.log_scales.detach().to(torch.float64)
-            log_area = ls.sum(1) - ls.min(1).values  # the two largest axes
-            visibility = torch.nn.functional.logsigmoid(model.opacity_logits.detach().to(torch.float64)) + log_area
-            keep = torch.topk(visibility, config.max_gaussians, sorted=False).indices.sort().values
-        model = model.subset(keep)
+    if config.max_gaussians:
+        model = model.most_visible(config.max_gaussians)
     info["estimated_on"] = len(model)
     return model, info
 
@@ -197,13 +194,31 @@ REFINED_WORSE = 0.05
 
 # Evidence -> confidence: each term maps one measurement to [0, 1] (1 = as good as a correct
 # registration shows); chosen on the tuning split of benchmarks/wild.py and the demo (see wild.md).
+CHANCE_FLOOR = 0.005  # verify scores below this are noise (a model verified against nothing scores 0)
+
+
+def _chance(e: dict) -> float:
+    """The verify score a wrong answer gets on this pair: the median over the other hypotheses
+    (verify_null). It depends on the models (colour, texture, how much of each view they fill), so
+    the agreement and margin terms are measured against it, not against fixed levels: fixed levels
+    chosen on one object (leica) refused true pairs of another whose scores all sit lower (yashica)."""
+    return max(e.get("verify_null", 0.0), CHANCE_FLOOR)
+
+
 CONFIDENCE_TERMS = {
-    # share of the pixels either model renders where A and T(B) show the same surface (verify.py)
-    "agreement": lambda e: (e.get("verify_final", 0.0) - 0.02) / 0.10,
-    # how much better the best answer verifies than the best different one
-    # (a part against its own mirror image verified at 0.087, as well as true pairs, but with a margin
-    # of 0.015; true pairs at overlap >= 0.3 had 0.03-0.11: tune split of wild.py)
-    "margin": lambda e: (e.get("verify_margin", 0.0) - 0.015) / 0.04,
+    # share of the pixels either model renders where A and T(B) show the same surface (verify.py),
+    # as a multiple of what the wrong hypotheses get (true pairs at overlap >= 0.15: 1.9-9 times;
+    # different objects and disjoint parts: 1.5-1.7; tune split of wild.py), and at least 0.01
+    "agreement": lambda e: min((e.get("verify_final", 0.0) - 0.01) / 0.03,
+                               (e.get("verify_final", 0.0) / _chance(e) - 1.7) / 2.0),
+    # how much better the best answer verifies than the best different one: as a ratio (negatives,
+    # a part against its own mirror image included, 1.05-1.21; true pairs 1.03-1.6 at overlap 0.15,
+    # 2.4-5 at 0.3: tune split of wild.py) or, as before, as a difference (a part against its mirror
+    # image 0.015, true pairs at overlap >= 0.3 0.03-0.11): where both models agree on much of each
+    # view, a different answer a few degrees off also verifies well and only the difference shows
+    "margin": lambda e: max((e.get("verify_score", 0.0) / max(e.get("verify_score", 0.0) - e.get("verify_margin", 0.0),
+                                                               CHANCE_FLOOR) - 1.3) / 0.7,
+                            (e.get("verify_margin", 0.0) - 0.015) / 0.04),
     "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
     "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
     # refinement stayed near the verified hypothesis (a wrong start wanders off)
@@ -361,7 +376,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     best, best_v = ranked[0]
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
                         "n_hypotheses": len(ranked)}
-    evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin)})
+    evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),
+                     "verify_null": float(np.median([v.score for _, v in ranked[1:]])) if len(ranked) > 1 else 0.0})
     T = T_coarse = best.transform
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame

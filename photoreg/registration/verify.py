@@ -54,24 +54,14 @@ def _spread(cams: list[Camera], k: int) -> list[Camera]:
     return [cams[i] for i in idx]
 
 
-def _subsample(model: GaussianModel, max_n: int) -> GaussianModel:
-    if len(model) <= max_n:
-        return model
-    with torch.no_grad():
-        ls = model.log_scales.detach().double()
-        vis = torch.nn.functional.logsigmoid(model.opacity_logits.detach().double()) + ls.sum(1) - ls.min(1).values
-        keep = torch.topk(vis, max_n, sorted=False).indices.sort().values
-    return model.subset(keep)
-
-
 def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list[Camera], cams_b: list[Camera],
            *, width: int = 64, n_views: int = 12, backend: str = "auto", near: float = 1e-3,
            max_gaussians: int = 200_000) -> Verified:
     """Agreement of A and T(B) at up to n_views viewpoints (half A's cameras, half B's moved by T)."""
     from ..rendering import render
 
-    a = _subsample(model_a, max_gaussians)
-    b = T.apply_to_model(_subsample(model_b, max_gaussians))
+    a = model_a.most_visible(max_gaussians)
+    b = T.apply_to_model(model_b.most_visible(max_gaussians))
     half = max(1, n_views // 2)
     cams = [c.resized(width) for c in _spread(cams_a, half)]
     cams += [T.apply_to_camera(c).resized(width) for c in _spread(cams_b, half)]
@@ -123,8 +113,8 @@ def overlap_cameras(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cam
 
     from ..rendering.projection import frustum_cull
 
-    am = _subsample(model_a, max_gaussians).means.detach().double()
-    bt = T.apply(_subsample(model_b, max_gaussians).means.detach().double()).numpy()
+    am = model_a.most_visible(max_gaussians).means.detach().double()
+    bt = T.apply(model_b.most_visible(max_gaussians).means.detach().double()).numpy()
     d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent,
                           workers=-1)
     shared = am[torch.as_tensor(np.isfinite(d))]
