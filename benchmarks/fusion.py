@@ -1,7 +1,7 @@
 """Fusion with the true transform (so only the fusion differs), per held-out view, and the
 fine-tune's drift from the truth.
 
-    python benchmarks/fusion.py [--scenes demo,snowmiku_plush] [--finetune N] [--out benchmarks/results/fusion]
+    python benchmarks/fusion.py [--scenes demo,snowmiku_plush,fox,mold_gold_cape] [--finetune N] [--out benchmarks/results/fusion]
 
 Columns: A alone, B alone (placed by the truth), concat (the paper's fusion), visibility (the rule
 that was the default with cameras), select (fusion/select.py, the default now, with both
@@ -191,7 +191,7 @@ def finetune_drift(c, iterations: int) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="demo,snowmiku_plush")
+    ap.add_argument("--scenes", default="demo,snowmiku_plush,fox,mold_gold_cape")
     ap.add_argument("--finetune", type=int, default=150, metavar="N", help="transform steps of the drift check (0: off)")
     ap.add_argument("--out", default=str(HERE / "results" / "fusion"))
     args = ap.parse_args(argv)
@@ -256,9 +256,9 @@ def write(out, rows, skipped):
     out = Path(out)
     lines = ["# Fusion with the true transform (`python benchmarks/fusion.py`)", "",
              f"Mean held-out PSNR (dB), 2 CPU cores (load at the end {os.getloadavg()[0]:.1f}). "
-             "select = the default with cameras (fusion/select.py); without cameras the default stays concat "
-             "(select without cameras is below it on the demo rows). Upper bound n/a: the all-images model is not "
-             "cached (paper_table.py trains it). Worst gap: the lowest per-view PSNR "
+             "The defaults (`--fuse auto`): visibility with both models' cameras, concat without; select "
+             "(fusion/select.py) is asked for by name. Upper bound: one model trained on all training images "
+             "(paper_table.py; n/a where it is not cached or, for the demo, not defined). Worst gap: the lowest per-view PSNR "
              "difference to the better single model (the issue asks for > -0.5 dB).", "",
              "| case | A | B | concat | visibility | select | select, no cameras | select + colour | upper bound | "
              "worst gap: visibility / select / no cameras |", "|---|---|---|---|---|---|---|---|---|---|"]
