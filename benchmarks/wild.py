@@ -338,7 +338,8 @@ def markdown(rows, machine) -> str:
     out = ["# Registration on real trained models (benchmarks/wild.py)", "",
            f"Machine: {machine}. Cases: {len(rows)}. Success: reported success and within 2 deg / 2 % / 2 % of "
            "the truth; errors over the successes. See the script's docstring for how pairs are made, and which "
-           "cases were used to choose parameters (split 'tune'); parameters were chosen on 'tune' only; which 'holdout' rows had been seen before a choice is stated below the tables.", "",
+           "cases were used to choose parameters (split 'tune'); which 'holdout' rows had been seen before "
+           "a choice is stated below the tables.", "",
            "## Positive pairs", ""] + summarise(rows) + ["", "## Negative pairs", ""] + negatives(rows) + \
           ["", "## Confidence calibration (every case)", ""] + calibration(rows) + \
           ["", "## Which generator found it", ""] + generators(rows) + [""]
