@@ -3,9 +3,9 @@ fine-tune's drift from the truth.
 
     python benchmarks/fusion.py [--scenes demo,snowmiku_plush,fox,mold_gold_cape] [--finetune N] [--out benchmarks/results/fusion]
 
-Columns: A alone, B alone (placed by the truth), concat (the paper's fusion), visibility (the rule
-that was the default with cameras), select (fusion/select.py, the default now, with both
-models' cameras), select without cameras (viewpoints chosen as registration chooses them),
+Columns: A alone, B alone (placed by the truth), concat (the paper's fusion, the default without
+cameras), visibility (the default with both models' cameras), select (fusion/select.py, asked for by
+name, with both models' cameras), select without cameras (viewpoints chosen as registration chooses them),
 select + colour harmonisation (fusion/harmonise.py), and the upper bound (one model trained
 on all training images) when benchmarks/paper_table.py has it cached (else n/a; the demo has none:
 its references are renders of the full scene). Per-view PSNR of every column is in the JSON.

@@ -321,14 +321,13 @@ def generators(rows):
 def rescore(rows):
     """Confidence and success from each row's stored evidence with the current confidence terms
     (pipeline.confidence_from: the transform does not depend on them, so this equals a rerun)."""
-    from photoreg.registration.pipeline import RegistrationConfig, confidence_from
+    from photoreg.registration.pipeline import RegistrationConfig, chance_level, confidence_from
 
     thr = RegistrationConfig().min_confidence
     for r in rows:
         if r.get("evidence") and "verify_final" in r["evidence"]:
-            if "verify_null" not in r["evidence"]:  # rows run before register() recorded it: the same median
-                v = [h["verified"] for h in r.get("hypotheses", [])]  # (stored best first, as ranked)
-                r["evidence"]["verify_null"] = float(np.median(v[1:])) if len(v) > 1 else 0.0
+            if "verify_null" not in r["evidence"]:  # rows run before register() recorded it (stored best first)
+                r["evidence"]["verify_null"] = chance_level([h["verified"] for h in r.get("hypotheses", [])])
             r["confidence"], weakest = confidence_from(r["evidence"])
             r["reported_success"] = r["confidence"] >= thr
             r["reason"] = "ok" if r["reported_success"] else f"low confidence {r['confidence']:.2f} ({weakest})"

@@ -197,12 +197,22 @@ REFINED_WORSE = 0.05
 CHANCE_FLOOR = 0.005  # verify scores below this are noise (a model verified against nothing scores 0)
 
 
+def chance_level(scores: list[float]) -> float:
+    """verify_null: the median verify score of the hypotheses after the best (scores best first, as
+    rank_hypotheses orders them; 0 when there is no other). It depends on the models (colour,
+    texture, how much of each view they fill), so the agreement and margin terms are measured
+    against it, not against fixed levels: fixed levels chosen on one object (leica) refused true
+    pairs of another whose scores all sit lower (yashica)."""
+    return float(np.median(scores[1:])) if len(scores) > 1 else 0.0
+
+
 def _chance(e: dict) -> float:
-    """The verify score a wrong answer gets on this pair: the median over the other hypotheses
-    (verify_null). It depends on the models (colour, texture, how much of each view they fill), so
-    the agreement and margin terms are measured against it, not against fixed levels: fixed levels
-    chosen on one object (leica) refused true pairs of another whose scores all sit lower (yashica)."""
     return max(e.get("verify_null", 0.0), CHANCE_FLOOR)
+
+
+def _runner_up(e: dict) -> float:
+    """The verify score of the best answer different from the chosen one."""
+    return max(e.get("verify_score", 0.0) - e.get("verify_margin", 0.0), CHANCE_FLOOR)
 
 
 CONFIDENCE_TERMS = {
@@ -216,8 +226,7 @@ CONFIDENCE_TERMS = {
     # 2.4-5 at 0.3: tune split of wild.py) or, as before, as a difference (a part against its mirror
     # image 0.015, true pairs at overlap >= 0.3 0.03-0.11): where both models agree on much of each
     # view, a different answer a few degrees off also verifies well and only the difference shows
-    "margin": lambda e: max((e.get("verify_score", 0.0) / max(e.get("verify_score", 0.0) - e.get("verify_margin", 0.0),
-                                                               CHANCE_FLOOR) - 1.3) / 0.7,
+    "margin": lambda e: max((e.get("verify_score", 0.0) / _runner_up(e) - 1.3) / 0.7,
                             (e.get("verify_margin", 0.0) - 0.015) / 0.04),
     "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
     "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
@@ -377,7 +386,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
                         "n_hypotheses": len(ranked)}
     evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),
-                     "verify_null": float(np.median([v.score for _, v in ranked[1:]])) if len(ranked) > 1 else 0.0})
+                     "verify_null": chance_level([v.score for _, v in ranked])})
     T = T_coarse = best.transform
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame

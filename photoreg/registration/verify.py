@@ -115,8 +115,7 @@ def overlap_cameras(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cam
 
     am = model_a.most_visible(max_gaussians).means.detach().double()
     bt = T.apply(model_b.most_visible(max_gaussians).means.detach().double()).numpy()
-    d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent,
-                          workers=-1)
+    d, _ = cKDTree(bt).query(am.numpy(), distance_upper_bound=OVERLAP_RADIUS * extent, workers=-1)
     shared = am[torch.as_tensor(np.isfinite(d))]
     if len(shared) == 0:
         return []
