@@ -16,12 +16,19 @@ Gaussian is an exact copy of the other part's), the second moved by a random Sim
            (benchmarks/paper_table.py's splits and cache): A and B trained independently, on photo
            sets sharing images in the overlap ("shared") and on disjoint ones ("disjoint"), with and
            without cameras
+  lowtex   the procedural room with its texture removed (every surface one colour, smoothly shaded:
+           low_texture), two partial models of ~100k Gaussians each as the demo makes them, with and
+           without cameras (overlaps >= 0.3)
+  sectors  three sectors of a wild model (azimuth about a random axis, neighbours sharing 30 % of a
+           sector's range), each perturbed as the pairs are, sectors 1 and 2 under their own random
+           Sim(3), registered together by register_many without cameras; the row's errors are the
+           worse of the two moved sectors (each within the bounds for a success)
 Negatives: parts of two different models; two disjoint parts of one model (a gap of 20 % between the
 cuts); a part against its own mirror image (moved by a random Sim(3)).
 
 Tuning and hold-out: parameters (confidence terms, verifier tolerances, viewpoint scores) were chosen on
 the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout" (yashica, leica seeds
-5-9, demo seeds 3-4, the trained pairs). Both are reported; wild.md says which hold-out rows had been
+5-9, demo seeds 3-4, the trained, lowtex and sectors cases). Both are reported; wild.md says which hold-out rows had been
 seen before a choice was made.
 A registration counts as a success when photoreg reports success and it is within 2 deg / 2 % / 2 % of
 the truth (a reported success outside that is a *wrong success*); on a negative any reported success
@@ -57,7 +64,9 @@ OK = (2.0, 2.0, 2.0)  # deg, %, %: a success
 TIGHT = (0.5, 0.5, 0.5)  # the calibration's "correct"
 
 
-def split_of(source: str, seed: int) -> str:
+def split_of(source: str, seed: int, kind: str = "wild") -> str:
+    if kind in ("sectors", "lowtex"):  # added after every choice was made: hold-out only
+        return "holdout"
     if source == "leica" and seed < 5:
         return "tune"
     if source == "demo" and seed < 3:
@@ -92,6 +101,94 @@ def demo_case(overlap, seed, cameras: bool):
 
     d = make_demo_pair(overlap, seed, n_gaussians=40_000)
     return d["model_a"], d["model_b"], d["cams_a"] if cameras else None, d["cams_b"] if cameras else None, d["truth"]
+
+
+LOWTEX_GAUSSIANS = 440_000  # the room's size for the low-texture pairs: ~100k Gaussians per part
+
+
+def low_texture(scene, meta):
+    """The demo room with its texture removed: every surface one colour (its mean colour), shaded by
+    a smooth brightening with height (soft light on smooth, untextured objects); the small
+    view-dependent SH terms averaged per surface too, so no Gaussian-level speckle is left."""
+    from photoreg.demo.scene import C0
+
+    sh = scene.sh.detach().clone()
+    labels = meta["labels"]
+    for k in labels.unique():
+        m = labels == k
+        sh[m] = sh[m].mean(0)
+    rgb = (C0 * sh[:, 0] + 0.5) * (0.85 + 0.05 * scene.means[:, 2:3].clamp(0, 3))
+    sh[:, 0] = (rgb.clamp(0, 1) - 0.5) / C0
+    return scene.replace(sh=sh)
+
+
+def lowtex_case(overlap, seed, cameras: bool):
+    """Two partial models of the untextured room (make_demo_pair's construction), ~100k Gaussians each."""
+    from photoreg.demo.scene import make_partial_model, make_room, make_trajectories
+    from photoreg.demo.scene import random_sim3 as room_sim3
+
+    scene, meta = make_room(seed=seed, n_gaussians=LOWTEX_GAUSSIANS)
+    scene = low_texture(scene, meta)
+    cams_a, cams_b, _ = make_trajectories(meta, overlap, seed=seed, width=256, height=192, model=scene)
+    a = make_partial_model(scene, cams_a, seed=2 * seed + 1)
+    b_world = make_partial_model(scene, cams_b, seed=2 * seed + 2)
+    s, R, t = room_sim3(seed, extent=float(meta["extent"]))
+    G = Sim3(torch.tensor(s, dtype=torch.float64), R, t)  # scene frame -> B's own frame
+    cb = [G.apply_to_camera(c) for c in cams_b]
+    return a, G.apply_to_model(b_world), cams_a if cameras else None, cb if cameras else None, G.inverse()
+
+
+SECTOR_SHARE = 0.3  # of each sector's azimuth range shared with each neighbour
+
+
+def sectors_case(source, seed, n: int = 3):
+    """n sectors of a wild model by azimuth about a random axis through its centre, neighbours sharing
+    SECTOR_SHARE of a sector's range, each perturbed as the pairs are, every sector but the first moved
+    by its own random Sim(3). Returns (models, truths): truths[k] maps sector k into sector 0's frame."""
+    m = load_model(DATA / WILD[source])
+    rng = np.random.default_rng(2000 + seed)
+    ext = robust_extent(m.means)
+    p = m.means.detach().double().numpy()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    u = np.cross(axis, rng.normal(size=3))
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    q = p - np.median(p, axis=0)
+    az = np.degrees(np.arctan2(q @ v, q @ u)) % 360.0
+    width = 360.0 / n / (1 - SECTOR_SHARE)  # sector width W with 2 * margin = SECTOR_SHARE * W
+    margin = (width - 360.0 / n) / 2
+    models, truths = [], []
+    for k in range(n):
+        lo = k * 360.0 / n - margin
+        d = (az - lo) % 360.0
+        part = perturb(m.subset(torch.as_tensor(np.flatnonzero(d <= width))), rng, ext, Perturbation())
+        if k == 0:
+            models.append(part.detach())
+            truths.append(None)
+            continue
+        G = random_sim3(rng, ext)  # sector 0's frame -> sector k's own frame
+        models.append(transform_model(part, G).detach())
+        truths.append(G.inverse())
+    return models, truths
+
+
+def run_sectors(case: dict, config) -> dict:
+    from photoreg.multi.graph import register_many
+
+    models, truths = sectors_case(case["source"], case["seed"])
+    t0 = time.perf_counter()
+    r = register_many(models, None, config)
+    seconds = time.perf_counter() - t0
+    ext = robust_extent(models[0].means)
+    per = [errors(r.transforms[k], truths[k], models[k].means, ext) for k in range(1, len(models))]
+    worst = {key: max(e[key] for e in per) for key in per[0]}
+    conf = [float(e.get("confidence", 0.0)) for e in r.edges if e.get("success")]
+    return {**case, "reported_success": bool(r.success), "confidence": min(conf) if r.success and conf else 0.0,
+            "reason": "ok" if r.success else f"left out: {r.reasons}", "seconds": seconds, "evidence": {},
+            "timings": r.timings, "n_gaussians": [len(m) for m in models], "hypotheses": [],
+            "errors": worst, "model_errors": per, "edges": [{k: e[k] for k in ("i", "j", "success", "confidence")
+                                                              if k in e} for e in r.edges]}
 
 
 def trained_models(scene: str, kind: str, overlap_level: str):
@@ -158,6 +255,15 @@ def build_cases(args) -> list[dict]:
             for seed in range(min(args.seeds, 3) + args.demo_holdout):
                 for cams in (True, False):
                     cases.append(dict(kind="demo", source="demo", overlap=ov, seed=seed, cameras=cams))
+    if "lowtex" in kinds:
+        for ov in [o for o in overlaps if o >= 0.3]:
+            for seed in range(args.lowtex_seeds):
+                for cams in (True, False):
+                    cases.append(dict(kind="lowtex", source="lowtex", overlap=ov, seed=seed, cameras=cams))
+    if "sectors" in kinds:
+        for source in WILD:
+            for seed in range(args.sector_seeds):
+                cases.append(dict(kind="sectors", source=source, overlap=SECTOR_SHARE, seed=seed, cameras=False))
     if "trained" in kinds:
         for scene in args.trained_scenes.split(","):
             for kind in ("shared", "disjoint"):
@@ -172,7 +278,7 @@ def build_cases(args) -> list[dict]:
                 for seed in range(max(1, args.seeds // 2)):
                     cases.append(dict(kind="negative", source=source, negative=neg, seed=seed, cameras=False))
     for c in cases:
-        c["split"] = split_of(c["source"], c["seed"])
+        c["split"] = split_of(c["source"], c["seed"], c["kind"])
         c["id"] = "/".join(str(c[k]) for k in ("kind", "source", "overlap", "pairing", "negative", "seed", "cameras")
                            if k in c)
     return cases
@@ -208,8 +314,12 @@ def overlap_evidence(a, b, ca, cb, r, config) -> dict:
 def run_case(case: dict, config) -> dict:
     from photoreg.registration.pipeline import register
 
+    if case["kind"] == "sectors":
+        return run_sectors(case, config)
     if case["kind"] == "wild":
         a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
+    elif case["kind"] == "lowtex":
+        a, b, ca, cb, truth = lowtex_case(case["overlap"], case["seed"], case["cameras"])
     elif case["kind"] == "demo":
         a, b, ca, cb, truth = demo_case(case["overlap"], case["seed"], case["cameras"])
     elif case["kind"] == "trained":
@@ -289,7 +399,7 @@ def calibration(rows):
     lines = ["| confidence | n | within 0.5 deg / 0.5 % / 0.5 % | within 2 deg / 2 % / 2 % | negatives |",
              "|---|---|---|---|---|"]
     for lo, hi in zip(bins[:-1], bins[1:]):
-        g = [r for r in rows if lo <= r["confidence"] < hi]
+        g = [r for r in rows if lo <= r["confidence"] < hi and r["kind"] != "sectors"]  # pairs only
         pos = [r for r in g if r["kind"] != "negative"]
         tight = sum(_within(r["errors"], TIGHT) for r in pos)
         loose = sum(_within(r["errors"], OK) for r in pos)
@@ -305,7 +415,7 @@ def generators(rows):
              "features3d had a good one | axes had a good one |", "|---|---|---|---|---|---|---|---|"]
     groups = {}
     for r in rows:
-        if r["kind"] != "negative":
+        if r["kind"] not in ("negative", "sectors"):
             groups.setdefault(r["kind"] + ("" if not r["cameras"] else " (cameras)"), []).append(r)
     for key in sorted(groups):
         g = groups[key]
@@ -358,6 +468,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=10, help="seeds per source and overlap (tune: leica 0-4)")
     ap.add_argument("--demo-holdout", type=int, default=2, help="demo seeds after the 3 tuning ones")
     ap.add_argument("--overlaps", default="0.15,0.3,0.5")
+    ap.add_argument("--lowtex-seeds", type=int, default=3, help="seeds of the low-texture room (overlaps >= 0.3)")
+    ap.add_argument("--sector-seeds", type=int, default=3, help="seeds of the three-sector cases per wild source")
     ap.add_argument("--trained-scenes", default="snowmiku_plush,fox")
     ap.add_argument("--split", choices=("all", "tune", "holdout"), default="all")
     ap.add_argument("--out", default=str(HERE / "results" / "wild"))

@@ -56,3 +56,59 @@ def test_the_mirror_image_fits_better_only_when_b_is_a_mirror_image(model):
     # B's placement over A's own region (the mirror image's best proper fit is no better than that)
     neg = chirality_check(p.a, b, G.inverse(), cams, CONFIG, ext, 1e-3 * ext)
     assert neg["ratio"] >= 1.0, neg
+
+
+def _wild_script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "wild.py"
+    spec = importlib.util.spec_from_file_location("wild_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_sector_truths_map_each_sector_back_onto_the_source_model(model):
+    """benchmarks/wild.py's three-sector cases: truth k undoes sector k's random Sim(3), so the
+    sector lands on the source model to within the perturbation's jitter; sectors cover the model."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    wild = _wild_script()
+    models, truths = wild.sectors_case("leica", 0)
+    src = model.means.double().numpy()
+    ext = robust_extent(model.means)
+    tree = cKDTree(src)
+    assert truths[0] is None and len(models) == 3
+    for m, T in zip(models[1:], truths[1:]):
+        d, _ = tree.query(T.apply(m.means.double()).numpy())
+        # jitter sigma 0.004 extent per axis: the 3D offset's median is ~1.54 sigma (a chi with 3 dof)
+        assert np.median(d) < 3 * 0.004 * ext, np.median(d) / ext
+        d_wrong, _ = tree.query(m.means.double().numpy())
+        assert np.median(d_wrong) > 10 * 0.004 * ext  # the moved sector itself is far from it
+    # three sectors of width 120 / (1 - share) deg each keep about 1 / (1 - share) of the model between them
+    kept = sum(len(m) for m in models) / 0.7  # before the perturbation's 30 % drop
+    assert abs(kept / len(model) - 1 / (1 - wild.SECTOR_SHARE)) < 0.05
+
+
+def test_low_texture_room_keeps_one_colour_per_surface_and_height():
+    import torch
+
+    from photoreg.demo.scene import make_room
+
+    wild = _wild_script()
+    scene, meta = make_room(seed=0, n_gaussians=3000)
+    flat = wild.low_texture(scene, meta)
+    z = scene.means[:, 2].clamp(0, 3)
+    for k in meta["labels"].unique():
+        m = meta["labels"] == k
+        if m.sum() < 10:
+            continue
+        dc = flat.sh[m, 0]
+        # colour = surface colour x (0.85 + 0.05 z): dividing out the shading leaves one colour
+        base = (0.28209479177387814 * dc + 0.5) / (0.85 + 0.05 * z[m, None])
+        unclamped = ((0.28209479177387814 * dc + 0.5) > 1e-4).all(1) & ((0.28209479177387814 * dc + 0.5) < 1 - 1e-4).all(1)
+        assert float(base[unclamped].std(0).max()) < 1e-4
+        assert torch.equal(flat.sh[m, 1:], flat.sh[m, 1:][:1].expand_as(flat.sh[m, 1:]))
+    floor = meta["labels"] == meta["label_names"].index("floor")
+    assert float((0.28209479177387814 * scene.sh[floor, 0]).std(0).max()) > 0.02  # the room it came from is textured
