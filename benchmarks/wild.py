@@ -124,18 +124,10 @@ def low_texture(scene, meta):
 
 def lowtex_case(overlap, seed, cameras: bool):
     """Two partial models of the untextured room (make_demo_pair's construction), ~100k Gaussians each."""
-    from photoreg.demo.scene import make_partial_model, make_room, make_trajectories
-    from photoreg.demo.scene import random_sim3 as room_sim3
+    from photoreg.demo.run import make_demo_pair
 
-    scene, meta = make_room(seed=seed, n_gaussians=LOWTEX_GAUSSIANS)
-    scene = low_texture(scene, meta)
-    cams_a, cams_b, _ = make_trajectories(meta, overlap, seed=seed, width=256, height=192, model=scene)
-    a = make_partial_model(scene, cams_a, seed=2 * seed + 1)
-    b_world = make_partial_model(scene, cams_b, seed=2 * seed + 2)
-    s, R, t = room_sim3(seed, extent=float(meta["extent"]))
-    G = Sim3(torch.tensor(s, dtype=torch.float64), R, t)  # scene frame -> B's own frame
-    cb = [G.apply_to_camera(c) for c in cams_b]
-    return a, G.apply_to_model(b_world), cams_a if cameras else None, cb if cameras else None, G.inverse()
+    d = make_demo_pair(overlap, seed, n_gaussians=LOWTEX_GAUSSIANS, recolour=low_texture)
+    return d["model_a"], d["model_b"], d["cams_a"] if cameras else None, d["cams_b"] if cameras else None, d["truth"]
 
 
 SECTOR_SHARE = 0.3  # of each sector's azimuth range shared with each neighbour

@@ -94,7 +94,7 @@ def test_sector_truths_map_each_sector_back_onto_the_source_model(model):
 def test_low_texture_room_keeps_one_colour_per_surface_and_height():
     import torch
 
-    from photoreg.demo.scene import make_room
+    from photoreg.demo.scene import C0, make_room
 
     wild = _wild_script()
     scene, meta = make_room(seed=0, n_gaussians=3000)
@@ -106,9 +106,10 @@ def test_low_texture_room_keeps_one_colour_per_surface_and_height():
             continue
         dc = flat.sh[m, 0]
         # colour = surface colour x (0.85 + 0.05 z): dividing out the shading leaves one colour
-        base = (0.28209479177387814 * dc + 0.5) / (0.85 + 0.05 * z[m, None])
-        unclamped = ((0.28209479177387814 * dc + 0.5) > 1e-4).all(1) & ((0.28209479177387814 * dc + 0.5) < 1 - 1e-4).all(1)
+        rgb = C0 * dc + 0.5
+        base = rgb / (0.85 + 0.05 * z[m, None])
+        unclamped = ((rgb > 1e-4) & (rgb < 1 - 1e-4)).all(1)
         assert float(base[unclamped].std(0).max()) < 1e-4
         assert torch.equal(flat.sh[m, 1:], flat.sh[m, 1:][:1].expand_as(flat.sh[m, 1:]))
     floor = meta["labels"] == meta["label_names"].index("floor")
-    assert float((0.28209479177387814 * scene.sh[floor, 0]).std(0).max()) > 0.02  # the room it came from is textured
+    assert float((C0 * scene.sh[floor, 0]).std(0).max()) > 0.02  # the room it came from is textured

@@ -15,12 +15,17 @@ from ..rendering import render
 from .scene import make_partial_model, make_room, make_trajectories, random_sim3
 
 
-def make_demo_pair(overlap: float = 0.5, seed: int = 0, n_gaussians: int = 40_000, width: int = 256):
+def make_demo_pair(overlap: float = 0.5, seed: int = 0, n_gaussians: int = 40_000, width: int = 256,
+                   recolour=None):
     """Everything the demo needs, deterministic in `seed`.
 
+    recolour: optional f(scene, meta) -> scene applied to the room before the partial models are cut
+    from it (benchmarks/wild.py's untextured room).
     Returns a dict: scene, meta, model_a, model_b (in its own random frame), cams_a, cams_b (B's, in
     B's frame), cams_test (A's frame), truth (the Sim3 mapping B into A's frame)."""
     scene, meta = make_room(seed=seed, n_gaussians=n_gaussians)
+    if recolour is not None:
+        scene = recolour(scene, meta)
     h = round(width * 3 / 4)
     cams_a, cams_b, cams_test = make_trajectories(meta, overlap, seed=seed, width=width, height=h, model=scene)
     model_a = make_partial_model(scene, cams_a, seed=2 * seed + 1)
