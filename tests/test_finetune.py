@@ -235,11 +235,23 @@ def test_started_from_a_registration_it_ends_closer_and_within_the_trust_region(
     assert e1["rotation_deg"] < 0.2 * e0["rotation_deg"] and e1["scale_rel"] < 0.3 * e0["scale_rel"], (e0, e1)
     # a start beyond the trust region: the transform moves at most trust_rotation_deg, and towards the truth
     far = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
-    res = _phase1(r, far, trust_rotation_deg=1.0)
+    res = _phase1(r, far, trust_rotation_deg=1.0, trust_rounds=1)
     moved = transform_errors(res.transforms[1], far, r["b"].means, 4.0)["rotation_deg"]
     e_far = transform_errors(far, G.inverse(), r["b"].means, 4.0)["rotation_deg"]
     e_end = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)["rotation_deg"]
     assert moved <= 1.0 + 1e-6 and e_end <= e_far + 1e-9, (moved, e_far, e_end)
+
+
+def test_a_start_beyond_the_trust_region_is_reached_in_rounds(two_robots):
+    """4 deg off with a 1 deg region: each round ends on the region's edge, is accepted by the held-out
+    images and re-centres the region, so the rounds walk to the truth, each at most 1 deg."""
+    r = two_robots
+    far = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
+    res = _phase1(r, far, trust_rotation_deg=1.0, trust_rounds=8)
+    rounds = res.config["phase1"]["rounds"]
+    e_end = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)["rotation_deg"]
+    assert e_end < 0.5, (e_end, rounds)
+    assert 4 <= len(rounds) <= 8 and all(ro["at_boundary"] for ro in rounds[:3]), rounds
 
 
 def test_it_never_reports_a_transform_the_held_out_images_reject(two_robots):

@@ -22,7 +22,10 @@ transforms. A few training images of every dataset (`holdout` of them) are held 
 the transforms of the checkpoint (the start included) that predicts them best are kept, and a
 moved one only when it predicts them better than the start by `accept_margin` (relative L1) on
 the mean and on at least as many held-out images as it predicts worse; so the fine-tune never reports a transform that the
-held-out images say is worse than where it began. Phase 2 (`iterations` steps) then optimises
+held-out images say is worse than where it began. When the kept transform lies on the trust
+region's edge (the start was further off than one region), the region is re-centred on it and
+phase 1 runs again, each round judged against the last one's transform, up to `trust_rounds`
+rounds: a registration 4 deg / 5 % off is repaired in steps of at most one region. Phase 2 (`iterations` steps) then optimises
 the Gaussians on every image with those transforms fixed.
 """
 
@@ -52,6 +55,7 @@ class FinetuneConfig:
     trust_rotation_deg: float = 2.0  # phase 1 stays within this of the starting transform ...
     trust_translation: float = 0.02  # ... this fraction of the cameras' extent ...
     trust_scale: float = 0.02  # ... and this in log-scale
+    trust_rounds: int = 4  # phase-1 rounds at most: a round whose accepted transform is on the region's edge re-centres it
     holdout: int = 2  # training images per dataset (of at least 4) held out of phase 1 to choose its transforms
     check_every: int = 25  # phase-1 checkpoints scored on the held-out images
     accept_margin: float = 0.002  # a moved transform must lower the held-out L1 by this fraction
@@ -144,6 +148,14 @@ def _clamp_trust(d: torch.Tensor, cfg) -> None:
                 d[sl] *= lim / n
 
 
+def _at_boundary(d: torch.Tensor, cfg, frac: float = 0.9) -> bool:
+    """Whether a transform increment lies on the trust region's edge (within `frac` of a limit)."""
+    d = d.detach()
+    return bool(abs(float(d[0])) >= frac * cfg.trust_scale
+                or float(d[1:4].norm()) >= frac * math.radians(cfg.trust_rotation_deg)
+                or float(d[4:7].norm()) >= frac * cfg.trust_translation)
+
+
 def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = None,
              callback=None) -> FinetuneResult:
     """Fuse `models` (each in its own frame, transforms[i] into models[0]'s frame, transforms[0]
@@ -177,12 +189,13 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
     extent = camera_extent([c for cams in placed_cams for c in cams])
     C = Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64), centre)
     deltas = {str(i): torch.zeros(7, dtype=torch.float64, requires_grad=True) for i in moving}
+    start = list(initial)  # the trust region's centre: the initial transforms, re-centred by phase 1's rounds
 
     def transform(i: int) -> Sim3:  # model i -> the first model's frame, as optimised so far
         if str(i) not in deltas:
-            return initial[i]
+            return start[i]
         d = deltas[str(i)]
-        return C @ Sim3.from_params(d[0], d[1:4], d[4:] * extent) @ C.inverse() @ initial[i]
+        return C @ Sim3.from_params(d[0], d[1:4], d[4:] * extent) @ C.inverse() @ start[i]
 
     bg = torch.zeros(3)
     losses, step_count = [], 0
@@ -213,47 +226,65 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
                 return [float((render_train(scene, camera(i, j, Ts), degree, bg)[0] - datasets[i].images[j])
                               .abs().mean()) for i, j in score_views]
 
-        opt_t = Adam(deltas, {k: cfg.lr_transform for k in deltas})
-        checks = [(0, score(), {k: v.detach().clone() for k, v in deltas.items()})]
-        order = []
-        for step in range(1, cfg.transform_iterations + 1):
-            if not order:
-                order = list(rng.permutation(len(train_views)))
-            i, j = train_views[order.pop()]
-            Ts = {k: transform(k) for k in moving}
-            rgb, _ = render_train(scene_at(Ts), camera(i, j, Ts, True), degree, bg)
-            loss = loss_of(rgb, datasets[i].images[j])
-            loss.backward()
-            f = math.exp(math.log(cfg.decay) * (step - 1) / max(1, cfg.transform_iterations - 1))
+        def run_round() -> dict:
+            """cfg.transform_iterations steps from start; the deltas end at the held-out choice (zero: keep start)."""
+            nonlocal step_count
+            opt_t = Adam(deltas, {k: cfg.lr_transform for k in deltas})
+            checks = [(0, score(), {k: v.detach().clone() for k, v in deltas.items()})]
+            order = []
+            for step in range(1, cfg.transform_iterations + 1):
+                if not order:
+                    order = list(rng.permutation(len(train_views)))
+                i, j = train_views[order.pop()]
+                Ts = {k: transform(k) for k in moving}
+                rgb, _ = render_train(scene_at(Ts), camera(i, j, Ts, True), degree, bg)
+                loss = loss_of(rgb, datasets[i].images[j])
+                loss.backward()
+                f = math.exp(math.log(cfg.decay) * (step - 1) / max(1, cfg.transform_iterations - 1))
+                with torch.no_grad():
+                    for k in deltas:
+                        opt_t.lrs[k] = cfg.lr_transform * f
+                    opt_t.step(deltas)
+                    for d in deltas.values():
+                        _clamp_trust(d, cfg)
+                lv = float(loss.detach())
+                step_count += 1
+                if step % cfg.log_every == 0 or step == 1:
+                    losses.append((step_count, lv))
+                bar.update(1)
+                if callback is not None:
+                    callback(step_count, lv)
+                if step % cfg.check_every == 0 or step == cfg.transform_iterations:
+                    checks.append((step, score(), {k: v.detach().clone() for k, v in deltas.items()}))
+            base = np.array(checks[0][1])
+            best = 0
+            for c, (st, sc, _) in enumerate(checks[1:], 1):
+                sc = np.array(sc)
+                # better on the mean, and on at least as many held-out images as it makes worse
+                # (an image that sees one model only does not change with that model's transform)
+                better = sc.mean() < base.mean() * (1 - cfg.accept_margin) and (sc < base).sum() >= (sc > base).sum()
+                if better and sc.mean() < np.mean(checks[best][1]):
+                    best = c
             with torch.no_grad():
-                for k in deltas:
-                    opt_t.lrs[k] = cfg.lr_transform * f
-                opt_t.step(deltas)
-                for d in deltas.values():
-                    _clamp_trust(d, cfg)
-            lv = float(loss.detach())
-            step_count += 1
-            if step % cfg.log_every == 0 or step == 1:
-                losses.append((step_count, lv))
-            bar.update(1)
-            if callback is not None:
-                callback(step_count, lv)
-            if step % cfg.check_every == 0 or step == cfg.transform_iterations:
-                checks.append((step, score(), {k: v.detach().clone() for k, v in deltas.items()}))
-        base = np.array(checks[0][1])
-        best = 0
-        for c, (st, sc, _) in enumerate(checks[1:], 1):
-            sc = np.array(sc)
-            # better on the mean, and on at least as many held-out images as it makes worse
-            # (an image that sees one model only does not change with that model's transform)
-            better = sc.mean() < base.mean() * (1 - cfg.accept_margin) and (sc < base).sum() >= (sc > base).sum()
-            if better and sc.mean() < np.mean(checks[best][1]):
-                best = c
-        with torch.no_grad():
-            for k, v in checks[best][2].items():
-                deltas[k].copy_(v)
-        phase1 = {"held_out_images": len(hold_views), "checkpoints": [(st, float(np.mean(sc))) for st, sc, _ in checks],
-                  "chosen_step": checks[best][0]}
+                for k, v in checks[best][2].items():
+                    deltas[k].copy_(v)
+            return {"checkpoints": [(st, float(np.mean(sc))) for st, sc, _ in checks], "chosen_step": checks[best][0],
+                    "at_boundary": best > 0 and any(_at_boundary(d, cfg) for d in deltas.values())}
+
+        rounds = []
+        while True:
+            rounds.append(run_round())
+            # the held-out images preferred a transform on the trust region's edge: the start was further off
+            # than one region; re-centre on the accepted transform and go on (each round must beat the last)
+            if not rounds[-1]["at_boundary"] or len(rounds) >= cfg.trust_rounds:
+                break
+            with torch.no_grad():
+                for k in moving:
+                    start[k] = transform(k).detach()
+                    deltas[str(k)].zero_()
+            bar.total = (bar.total or 0) + cfg.transform_iterations
+        phase1 = {"held_out_images": len(hold_views), "checkpoints": rounds[0]["checkpoints"],
+                  "chosen_step": rounds[-1]["chosen_step"], "rounds": rounds}
     # phase 2: the Gaussians, with the transforms fixed, in the first model's frame
     final = [transform(k).detach() for k in range(len(parts))]
     final[0] = initial[0] if 0 not in moving else final[0]
