@@ -31,6 +31,8 @@ f64 = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
 G = Sim3(f64(2.5), rotvec_to_matrix(f64([0.3, -0.8, 0.5])), f64([1.0, -2.0, 0.7]))
 # a registration 1.5 deg, 2 % in scale and a few cm off (applied in A's frame)
 ERROR = Sim3(f64(1.02), rotvec_to_matrix(f64([0.0, 0.0, math.radians(1.5)])), f64([0.03, -0.02, 0.0]))
+# a registration 4 deg off (about A's origin): beyond a 1 deg trust region
+FAR_START = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
 
 
 def _cams(angles, name):
@@ -234,7 +236,7 @@ def test_started_from_a_registration_it_ends_closer_and_within_the_trust_region(
     e1 = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)
     assert e1["rotation_deg"] < 0.2 * e0["rotation_deg"] and e1["scale_rel"] < 0.3 * e0["scale_rel"], (e0, e1)
     # a start beyond the trust region: the transform moves at most trust_rotation_deg, and towards the truth
-    far = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
+    far = FAR_START
     res = _phase1(r, far, trust_rotation_deg=1.0, trust_rounds=1)
     moved = transform_errors(res.transforms[1], far, r["b"].means, 4.0)["rotation_deg"]
     e_far = transform_errors(far, G.inverse(), r["b"].means, 4.0)["rotation_deg"]
@@ -246,7 +248,7 @@ def test_a_start_beyond_the_trust_region_is_reached_in_rounds(two_robots):
     """4 deg off with a 1 deg region: each round ends on the region's edge, is accepted by the held-out
     images and re-centres the region, so the rounds walk to the truth, each at most 1 deg."""
     r = two_robots
-    far = Sim3(f64(1.0), rotvec_to_matrix(f64([0.0, 0.0, math.radians(4.0)])), f64([0.0, 0.0, 0.0])) @ G.inverse()
+    far = FAR_START
     res = _phase1(r, far, trust_rotation_deg=1.0, trust_rounds=8)
     rounds = res.config["phase1"]["rounds"]
     e_end = transform_errors(res.transforms[1], G.inverse(), r["b"].means, 4.0)["rotation_deg"]

@@ -138,11 +138,18 @@ def _holdout_split(datasets, n_hold: int):
     return train, hold
 
 
+def _trust_limits(cfg) -> tuple:
+    """(slice, limit) of each part of a transform increment: log-scale, rotation vector, translation / extent."""
+    return ((slice(0, 1), cfg.trust_scale), (slice(1, 4), math.radians(cfg.trust_rotation_deg)),
+            (slice(4, 7), cfg.trust_translation))
+
+
 def _clamp_trust(d: torch.Tensor, cfg) -> None:
-    """Project a transform increment (log-scale, rotation vector, translation / extent) into the trust region."""
+    """Project a transform increment into the trust region."""
+    (_, lim_scale), *vector_parts = _trust_limits(cfg)
     with torch.no_grad():
-        d[0].clamp_(-cfg.trust_scale, cfg.trust_scale)
-        for sl, lim in ((slice(1, 4), math.radians(cfg.trust_rotation_deg)), (slice(4, 7), cfg.trust_translation)):
+        d[0].clamp_(-lim_scale, lim_scale)
+        for sl, lim in vector_parts:
             n = float(d[sl].norm())
             if n > lim:
                 d[sl] *= lim / n
@@ -151,9 +158,7 @@ def _clamp_trust(d: torch.Tensor, cfg) -> None:
 def _at_boundary(d: torch.Tensor, cfg, frac: float = 0.9) -> bool:
     """Whether a transform increment lies on the trust region's edge (within `frac` of a limit)."""
     d = d.detach()
-    return bool(abs(float(d[0])) >= frac * cfg.trust_scale
-                or float(d[1:4].norm()) >= frac * math.radians(cfg.trust_rotation_deg)
-                or float(d[4:7].norm()) >= frac * cfg.trust_translation)
+    return any(float(d[sl].norm()) >= frac * lim for sl, lim in _trust_limits(cfg))
 
 
 def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = None,
