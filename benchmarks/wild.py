@@ -23,6 +23,9 @@ Gaussian is an exact copy of the other part's), the second moved by a random Sim
            sector's range), each perturbed as the pairs are, sectors 1 and 2 under their own random
            Sim(3), registered together by register_many without cameras; the row's errors are the
            worse of the two moved sectors (each within the bounds for a success)
+  ablation the wild pairs with part of the perturbation switched off (--ablations: no_jitter, jitter_only,
+           none; ABLATIONS), to see which part limits the accuracy; left out of the calibration and
+           generator tables
 Negatives: parts of two different models; two disjoint parts of one model (a gap of 20 % between the
 cuts); a part against its own mirror image (moved by a random Sim(3)).
 
@@ -61,6 +64,9 @@ DATA = HERE.parent.parent / "shared" / "data"
 WILD = {"leica": "wild/leica_sofort_top8192/leica-sofort-top8192.ply",
         "yashica": "wild/yashica_t4_top8192/yashica-t4-top8192.ply"}
 OK = (2.0, 2.0, 2.0)  # deg, %, %: a success
+ABLATIONS = {"no_jitter": dict(jitter=0.0),
+             "jitter_only": dict(drop=0.0, log_scale_sigma=0.0, colour_sigma=0.0, opacity_sigma=0.0),
+             "none": dict(drop=0.0, jitter=0.0, log_scale_sigma=0.0, colour_sigma=0.0, opacity_sigma=0.0)}
 TIGHT = (0.5, 0.5, 0.5)  # the calibration's "correct"
 
 
@@ -90,9 +96,9 @@ def cameras_for_part(cams, means_part, means_other):
     return out
 
 
-def wild_case(source, overlap, seed):
+def wild_case(source, overlap, seed, perturbation: Perturbation | None = None):
     m = load_model(DATA / WILD[source])
-    p = make_pair(m, overlap, seed)
+    p = make_pair(m, overlap, seed, perturbation=perturbation)
     return p.a, p.b, None, None, p.truth
 
 
@@ -242,6 +248,15 @@ def build_cases(args) -> list[dict]:
             for ov in overlaps:
                 for seed in seeds:
                     cases.append(dict(kind="wild", source=source, overlap=ov, seed=seed, cameras=False))
+    if "ablation" in kinds:
+        for name in args.ablations.split(","):
+            if name not in ABLATIONS:
+                raise SystemExit(f"unknown ablation {name!r}: one of {', '.join(ABLATIONS)}")
+            for source in WILD:
+                for ov in overlaps:
+                    for seed in seeds:
+                        cases.append(dict(kind="ablation", source=source, overlap=ov, pairing=name, seed=seed,
+                                          cameras=False))
     if "demo" in kinds:
         for ov in overlaps:
             for seed in range(min(args.seeds, 3) + args.demo_holdout):
@@ -310,6 +325,9 @@ def run_case(case: dict, config) -> dict:
         return run_sectors(case, config)
     if case["kind"] == "wild":
         a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
+    elif case["kind"] == "ablation":
+        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"],
+                                        Perturbation(**ABLATIONS[case["pairing"]]))
     elif case["kind"] == "lowtex":
         a, b, ca, cb, truth = lowtex_case(case["overlap"], case["seed"], case["cameras"])
     elif case["kind"] == "demo":
@@ -391,7 +409,8 @@ def calibration(rows):
     lines = ["| confidence | n | within 0.5 deg / 0.5 % / 0.5 % | within 2 deg / 2 % / 2 % | negatives |",
              "|---|---|---|---|---|"]
     for lo, hi in zip(bins[:-1], bins[1:]):
-        g = [r for r in rows if lo <= r["confidence"] < hi and r["kind"] != "sectors"]  # pairs only
+        # the benchmark's pairs only
+        g = [r for r in rows if lo <= r["confidence"] < hi and r["kind"] not in ("sectors", "ablation")]
         pos = [r for r in g if r["kind"] != "negative"]
         tight = sum(_within(r["errors"], TIGHT) for r in pos)
         loose = sum(_within(r["errors"], OK) for r in pos)
@@ -407,7 +426,7 @@ def generators(rows):
              "features3d had a good one | axes had a good one |", "|---|---|---|---|---|---|---|---|"]
     groups = {}
     for r in rows:
-        if r["kind"] not in ("negative", "sectors"):
+        if r["kind"] not in ("negative", "sectors", "ablation"):
             groups.setdefault(r["kind"] + ("" if not r["cameras"] else " (cameras)"), []).append(r)
     for key in sorted(groups):
         g = groups[key]
@@ -463,6 +482,7 @@ def main(argv=None):
     ap.add_argument("--lowtex-seeds", type=int, default=3, help="seeds of the low-texture room (overlaps >= 0.3)")
     ap.add_argument("--sector-seeds", type=int, default=3, help="seeds of the three-sector cases per wild source")
     ap.add_argument("--trained-scenes", default="snowmiku_plush,fox")
+    ap.add_argument("--ablations", default=",".join(ABLATIONS), help="perturbations of the 'ablation' kind")
     ap.add_argument("--split", choices=("all", "tune", "holdout"), default="all")
     ap.add_argument("--out", default=str(HERE / "results" / "wild"))
     ap.add_argument("--fresh", action="store_true", help="rerun finished cases")
