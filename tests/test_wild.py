@@ -91,6 +91,36 @@ def test_sector_truths_map_each_sector_back_onto_the_source_model(model):
     assert abs(kept / len(model) - 1 / (1 - wild.SECTOR_SHARE)) < 0.05
 
 
+def test_ablation_cases_switch_off_exactly_the_named_perturbation(model):
+    """benchmarks/wild.py's 'ablation' kind: with nothing perturbed the truth maps every Gaussian of B
+    onto the very Gaussian of the source model it was cut from; with only the jitter, B keeps every
+    Gaussian and its colours exactly, and sits at the jitter's distance."""
+    import numpy as np
+    import torch
+    from scipy.spatial import cKDTree
+
+    wild = _wild_script()
+    src = model.means.double().numpy()
+    ext = robust_extent(model.means)
+    tree = cKDTree(src)
+    _, b_none, _, _, t_none = wild.wild_case("leica", 0.3, 2, wild.Perturbation(**wild.ABLATIONS["none"]))
+    d, j = tree.query(t_none.apply(b_none.means.double()).numpy())
+    # B is stored in float32: the rounding of its moved coordinates, scaled back by the truth (x4 for
+    # the float32 arithmetic of the move itself)
+    bound = 4 * float(t_none.scale) * 2.0 ** -24 * float(b_none.means.abs().max()) * 3 ** 0.5
+    assert d.max() < bound, (d.max(), bound)
+    # colour (DC; the higher bands turn with B) and opacity are the source's, untouched
+    assert torch.equal(b_none.sh[:, 0], model.sh[j, 0]) and torch.equal(b_none.opacity_logits, model.opacity_logits[j])
+    _, b_jit, _, _, t_jit = wild.wild_case("leica", 0.3, 2, wild.Perturbation(**wild.ABLATIONS["jitter_only"]))
+    assert len(b_jit) == len(b_none)  # nothing dropped
+    assert torch.equal(b_jit.sh, b_none.sh)
+    off = (t_jit.apply(b_jit.means.double()) - t_none.apply(b_none.means.double())).norm(dim=1).numpy()
+    # sigma 0.004 extent per axis: the 3D offset's median is ~1.54 sigma (a chi with 3 dof)
+    assert 1.2 * 0.004 * ext < np.median(off) < 1.9 * 0.004 * ext, np.median(off) / ext
+    # neither drops a Gaussian, so both draw the same random numbers before the Sim(3): the same one
+    assert torch.equal(t_jit.matrix(), t_none.matrix())
+
+
 def test_low_texture_room_keeps_one_colour_per_surface_and_height():
     import torch
 
