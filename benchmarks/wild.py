@@ -41,6 +41,7 @@ is a false success.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -64,9 +65,9 @@ DATA = HERE.parent.parent / "shared" / "data"
 WILD = {"leica": "wild/leica_sofort_top8192/leica-sofort-top8192.ply",
         "yashica": "wild/yashica_t4_top8192/yashica-t4-top8192.ply"}
 OK = (2.0, 2.0, 2.0)  # deg, %, %: a success
-ABLATIONS = {"no_jitter": dict(jitter=0.0),
-             "jitter_only": dict(drop=0.0, log_scale_sigma=0.0, colour_sigma=0.0, opacity_sigma=0.0),
-             "none": dict(drop=0.0, jitter=0.0, log_scale_sigma=0.0, colour_sigma=0.0, opacity_sigma=0.0)}
+_NOTHING = {f.name: 0.0 for f in dataclasses.fields(Perturbation)}  # every part of the perturbation off
+ABLATIONS = {"no_jitter": dict(jitter=0.0), "jitter_only": {**_NOTHING, "jitter": Perturbation.jitter},
+             "none": _NOTHING}
 TIGHT = (0.5, 0.5, 0.5)  # the calibration's "correct"
 
 

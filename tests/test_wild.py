@@ -114,11 +114,12 @@ def test_ablation_cases_switch_off_exactly_the_named_perturbation(model):
     _, b_jit, _, _, t_jit = wild.wild_case("leica", 0.3, 2, wild.Perturbation(**wild.ABLATIONS["jitter_only"]))
     assert len(b_jit) == len(b_none)  # nothing dropped
     assert torch.equal(b_jit.sh, b_none.sh)
-    off = (t_jit.apply(b_jit.means.double()) - t_none.apply(b_none.means.double())).norm(dim=1).numpy()
-    # sigma 0.004 extent per axis: the 3D offset's median is ~1.54 sigma (a chi with 3 dof)
-    assert 1.2 * 0.004 * ext < np.median(off) < 1.9 * 0.004 * ext, np.median(off) / ext
     # neither drops a Gaussian, so both draw the same random numbers before the Sim(3): the same one
     assert torch.equal(t_jit.matrix(), t_none.matrix())
+    off = (t_jit.apply(b_jit.means.double()) - t_none.apply(b_none.means.double())).norm(dim=1).numpy()
+    # sigma = jitter x extent per axis: the 3D offset's median is ~1.54 sigma (a chi with 3 dof)
+    sigma = wild.Perturbation().jitter * ext
+    assert 1.2 * sigma < np.median(off) < 1.9 * sigma, np.median(off) / ext
 
 
 def test_low_texture_room_keeps_one_colour_per_surface_and_height():
