@@ -89,10 +89,15 @@ def test_the_verifier_prefers_the_true_transform_among_decoys(demo_pair):
     decoys = [about_pivot([0, 0, math.radians(8)]), about_pivot([0, 0, 0], 1.15), about_pivot([math.pi, 0, 0]),
               about_pivot([0.3, -0.2, 0.5], 0.8), Sim3.identity()]
     hyps = [Hypothesis(T, f"decoy{k}", 1.0) for k, T in enumerate(decoys)] + [Hypothesis(truth, "truth", 0.0)]
-    ranked, margin = rank_hypotheses(d["model_a"], d["model_b"], hyps, d["cams_a"], d["cams_b"],
-                                     extent_a=float(d["meta"]["extent"]))
+    ranked, runner_up = rank_hypotheses(d["model_a"], d["model_b"], hyps, d["cams_a"], d["cams_b"],
+                                        extent_a=float(d["meta"]["extent"]))
     assert ranked[0][0].source == "truth"
-    assert margin > 0.5 * ranked[0][1].score > 0  # the runner-up verifies at less than half as well
+    best = ranked[0][1]
+    # the runner-up verifies at less than half as well in the renders, and the truth lays more of the
+    # centres onto each other than any decoy (the same Gaussians in both parts: a large share)
+    assert runner_up is not None and runner_up[0].source != "truth"
+    assert best.score - runner_up[1].score > 0.5 * best.score > 0
+    assert best.geometric > max(v.geometric for h, v in ranked if h.source != "truth")
     # the truth's agreeing pixels are in the overlap: their centroid lies inside A's bounds
     lo, hi = d["model_a"].means.double().min(0).values, d["model_a"].means.double().max(0).values
     p = torch.as_tensor(ranked[0][1].points)
@@ -236,3 +241,26 @@ def test_confidence_is_measured_against_the_pairs_own_chance_level():
     at_chance = evidence(0.30, 0.29, 0.295)
     assert terms(at_chance)["agreement"] == 0.0 and terms(at_chance)["margin"] == 0.0
     assert confidence_from(at_chance)[0] <= 0.25
+
+
+def test_geometric_agreement_is_one_for_the_truth_and_zero_without_overlap_whatever_the_frames():
+    """A model against a similarity-moved copy of itself: under the inverse of that move every centre
+    lies on the other's surface (the same points, normals and colours: the fraction is 1 up to float
+    rounding); under a transform that puts the copy beyond the model, none does (0); a 90 deg turn
+    about the centre lays far fewer onto each other."""
+    from photoreg.registration.verify import geometric_agreement
+
+    a = shell_object(seed=2, n=3000)
+    G = Sim3(torch.tensor(0.3), rotvec_to_matrix(torch.tensor([0.4, 1.1, -0.3], dtype=torch.float64)),
+             torch.tensor([5.0, -2.0, 1.0], dtype=torch.float64))
+    b = G.apply_to_model(a)
+    c = a.means.double().mean(0)
+    turn = Sim3(torch.tensor(1.0), rotvec_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64)),
+                torch.zeros(3, dtype=torch.float64))
+    turn = Sim3(torch.tensor(1.0), turn.R, c - turn.R @ c) @ G.inverse()
+    far = Sim3(torch.tensor(1.0), torch.eye(3, dtype=torch.float64),
+               torch.tensor([1e4, 0.0, 0.0], dtype=torch.float64)) @ G.inverse()
+    g_truth, g_turn, g_far = geometric_agreement(a, b, [G.inverse(), turn, far])
+    assert g_truth > 0.999
+    assert g_far == 0.0
+    assert g_turn < 0.5 * g_truth

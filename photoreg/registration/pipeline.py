@@ -226,8 +226,12 @@ CONFIDENCE_TERMS = {
     # 2.4-5 at 0.3: tune split of wild.py) or, as before, as a difference (a part against its mirror
     # image 0.015, true pairs at overlap >= 0.3 0.03-0.11): where both models agree on much of each
     # view, a different answer a few degrees off also verifies well and only the difference shows
+    # or as the ratio of the combined scores (render x 3D agreement, verify.rank_hypotheses): on the
+    # tuning pairs at overlap 0.15 (leica seeds 0-4 and 10-17) 1.2-6.9 for the true answer, against
+    # 1.0-1.7 for different objects and disjoint parts (a part against its mirror image: chirality)
     "margin": lambda e: max((e.get("verify_score", 0.0) / _runner_up(e) - 1.3) / 0.7,
-                            (e.get("verify_margin", 0.0) - 0.015) / 0.04),
+                            (e.get("verify_margin", 0.0) - 0.015) / 0.04,
+                            (e.get("combined_ratio", 0.0) - 1.8) / 0.7),
     "overlap": lambda e: e.get("overlap_fraction", 0.0) / 0.08,
     "photometric": lambda e: (0.85 - e.get("residual_ratio", 1.0)) / 0.35,
     # refinement stayed near the verified hypothesis (a wrong start wanders off)
@@ -238,11 +242,13 @@ CONFIDENCE_TERMS = {
 
 def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfig, extent_a: float,
                     near_a: float) -> dict:
-    """How well B's mirror image fits A, against B itself: both verified at A's own viewpoints, the
-    mirror under the best of the view-free generators' hypotheses for it. ratio = mirror / B; a
-    part and its mirror image cannot both fit, so ratio >= 1 says the evidence does not know which
-    one it saw (wild.md: a real object against its own mirror image registered at 0.515)."""
+    """How well B's mirror image fits A, against B itself: both verified at A's own viewpoints and in
+    3D (verify.Verified.combined, as hypotheses are ranked), the mirror under the best of the
+    view-free generators' hypotheses for it. ratio = mirror / B; a part and its mirror image cannot
+    both fit, so ratio >= 1 says the evidence does not know which one it saw (wild.md: a real object
+    against its own mirror image registered at 0.515)."""
     from ..geometry.transform import mirror_model
+    from .verify import geometric_agreement
 
     mirror = mirror_model(model_b)
     found = []
@@ -256,14 +262,19 @@ def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfi
     kw = dict(width=config.verify_width, n_views=config.verify_views, backend=config.backend, near=near_a)
     # A's viewpoints for both halves (B's cameras cannot be mirrored into proper cameras)
     own = verify(model_a, model_b, T, cams_a, [T.inverse().apply_to_camera(c) for c in cams_a], **kw)
-    best_score, best_source = 0.0, None
-    for h in found:
+    own.geometric = geometric_agreement(model_a, model_b, [T], seed=config.seed)[0]
+    geometric = geometric_agreement(model_a, mirror, [h.transform for h in found], seed=config.seed) if found else []
+    best, best_source = None, None
+    for h, g in zip(found, geometric):
         v = verify(model_a, mirror, h.transform, cams_a, [h.transform.inverse().apply_to_camera(c) for c in cams_a],
                    **kw)
-        if v.score > best_score:
-            best_score, best_source = v.score, h.source
-    ratio = best_score / max(own.score, 1e-9)
-    return {"verify_b": float(own.score), "verify_mirror": float(best_score), "mirror_hypothesis": best_source,
+        v.geometric = g
+        if best is None or v.combined > best.combined:
+            best, best_source = v, h.source
+    ratio = best.combined / max(own.combined, 1e-12) if best is not None else 0.0
+    return {"verify_b": float(own.score), "geometric_b": float(own.geometric),
+            "verify_mirror": float(best.score) if best else 0.0,
+            "geometric_mirror": float(best.geometric) if best else 0.0, "mirror_hypothesis": best_source,
             "n_mirror_hypotheses": len(found), "ratio": float(ratio)}
 
 
@@ -371,9 +382,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                      {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
-    ranked, margin = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
-                                     width=config.verify_width, n_views=config.verify_views,
-                                     backend=config.backend, near=near_a)
+    ranked, runner_up = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
+                                        width=config.verify_width, n_views=config.verify_views,
+                                        backend=config.backend, near=near_a, seed=config.seed)
     timings["verify"] = time.perf_counter() - t0
     stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
                              "transform": _sim3_summary(h.transform), "verified": v.to_dict()}
@@ -383,10 +394,14 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                   f"({evidence['n_inliers']} keypoint inliers): the models may not overlap")
         return RegistrationResult(None, False, 0.0, reason, stages, timings, pairs=pair_list, evidence=evidence)
     best, best_v = ranked[0]
+    margin = best_v.score - (runner_up[1].score if runner_up else 0.0)
+    # capped (1e6: no runner-up) so that registration.json stays plain JSON
+    combined_ratio = min(best_v.combined / max(runner_up[1].combined, 1e-12), 1e6) if runner_up else 1e6
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
-                        "n_hypotheses": len(ranked)}
+                        "combined_ratio": float(combined_ratio), "n_hypotheses": len(ranked)}
     evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),
-                     "verify_null": chance_level([v.score for _, v in ranked])})
+                     "verify_null": chance_level([v.score for _, v in ranked]),
+                     "geometric": float(best_v.geometric), "combined_ratio": float(combined_ratio)})
     T = T_coarse = best.transform
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame

@@ -5,8 +5,13 @@ point pairs), is scored the same way: A and T(B) are rendered at shared viewpoin
 B's cameras moved by T, small images), and on the pixels either model renders we count those where
 both render the same surface: depth within a few percent and the same colour. A wrong transform puts
 B's surfaces in front of or behind A's, or paints other colours, and scores near zero whatever its
-generator thought of it. The best hypothesis goes to the photometric refinement; its margin over
-the best *different* runner-up is evidence for the confidence.
+generator thought of it. Each hypothesis is also scored in 3D (geometric_agreement: the share of
+both models' Gaussian centres that T lays onto the other's surface, normals and colours agreeing),
+and ranked by the product of the two: at a small overlap a wrong transform that paints a similar
+share of pixels rarely also lays the centres onto each other, and the other way round (wild.md:
+at overlap 0.15 the render score alone put a wrong answer first on 2 of 13 tuning pairs and within
+1.25x of the best on 9; the product on none and 4). The best hypothesis goes to the photometric
+refinement; its margin over the best *different* runner-up is evidence for the confidence.
 """
 
 from __future__ import annotations
@@ -41,10 +46,17 @@ class Verified:
     cameras: list = field(default_factory=list)
     per_view: list = field(default_factory=list)
     surface_agreement: float = 0.0  # agreeing pixels / pixels both render, averaged over views
+    geometric: float = 0.0  # geometric_agreement (set by rank_hypotheses)
+
+    @property
+    def combined(self) -> float:
+        """What hypotheses are ranked by: the render score times the 3D agreement above chance."""
+        return self.score * (self.geometric + GEOMETRIC_FLOOR)
 
     def to_dict(self) -> dict:
         return {"score": self.score, "covisible": self.covisible, "depth_agreement": self.depth_agreement,
-                "colour_agreement": self.colour_agreement, "surface_agreement": self.surface_agreement}
+                "colour_agreement": self.colour_agreement, "surface_agreement": self.surface_agreement,
+                "geometric": self.geometric, "combined": self.combined}
 
 
 def _spread(cams: list[Camera], k: int) -> list[Camera]:
@@ -151,22 +163,46 @@ def same_transform(T1: Sim3, T2: Sim3, points: torch.Tensor, extent: float, *, d
     return float(d.pow(2).mean().sqrt()) <= frac * extent
 
 
-def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, **kw):
-    """Verify every hypothesis (duplicates, the same answer from several generators, verified once);
-    returns [(hypothesis, Verified)] best first, and the margin: best score minus the best score of a
-    hypothesis that is a different answer (0 when there is only one answer)."""
+# A model's centres against an unrelated cloud lie on its surface at a fraction below this
+# (features3d.FAILURE_SCORE's measurement: random clouds < 0.01): what 3D agreement is worth at chance.
+GEOMETRIC_FLOOR = 0.01
+
+
+def geometric_agreement(model_a: GaussianModel, model_b: GaussianModel, transforms: list[Sim3], *,
+                        seed: int = 0) -> list[float]:
+    """Per transform T, the symmetric share of A's and T(B)'s Gaussian centres that lie on the other's
+    surface (hypotheses.overlap_score: a centre of the other within 3 of A's units, normals agreeing
+    to |cos| >= 0.8, RGB within 0.1), on both models' clouds as features3d builds them. Scale-free, in
+    [0, 1]; 0 for every T when a model has too few usable Gaussians."""
+    from .features3d import MAX_SUPPORT, SCORE_UNITS
+    from .hypotheses import model_cloud, overlap_score, subsample_rate
+
+    rate = subsample_rate([model_a, model_b], MAX_SUPPORT)
+    ca, cb = model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
+    if len(ca) < 10 or len(cb) < 10:
+        return [0.0] * len(transforms)
+    return [overlap_score(ca, cb, T, units=SCORE_UNITS, seed=seed)["fraction"] for T in transforms]
+
+
+def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, seed: int = 0, **kw):
+    """Verify every hypothesis (duplicates, the same answer from several generators, verified once),
+    in the renders (verify) and in 3D (geometric_agreement); returns [(hypothesis, Verified)] best
+    first by Verified.combined, and the runner-up: the first of them that is a different answer from
+    the best (same_transform), or None."""
     verified = []
     for h in hypotheses:
         dup = next((v for g, v in verified if same_transform(g.transform, h.transform, model_b.means, extent_a,
                                                              deg=0.5, frac=0.005)), None)
         verified.append((h, dup if dup is not None else verify(model_a, model_b, h.transform, cams_a, cams_b, **kw)))
-    verified.sort(key=lambda hv: -hv[1].score)
     if not verified:
-        return [], 0.0
-    best_h, best_v = verified[0]
+        return [], None
+    unique = list({id(v): (h, v) for h, v in verified}.values())
+    for (_, v), g in zip(unique, geometric_agreement(model_a, model_b, [h.transform for h, _ in unique], seed=seed)):
+        v.geometric = float(g)
+    verified.sort(key=lambda hv: -hv[1].combined)
+    best_h = verified[0][0]
     k = first_different(best_h.transform, [h.transform for h, _ in verified[1:]], model_b.means, extent_a)
-    runner = verified[1 + k][1].score if k is not None else 0.0
-    return verified, best_v.score - runner
+    return verified, (verified[1 + k] if k is not None else None)
 
 
 def first_different(T: Sim3, others: list[Sim3], points: torch.Tensor, extent: float) -> int | None:
