@@ -172,7 +172,8 @@ def build_report(model_a, model_b, result, cameras_a=None, cameras_b=None, confi
                                              f"{len(m['inlier'])} correspondences, {sum(m['inlier'])} RANSAC inliers"))
     hyp_rows = "".join(
         f"<tr><td>{k + 1}</td><td>{html.escape(h['source'])}</td><td>{h['score']:.4g}</td>"
-        f"<td>{h['verified']['score']:.4f}</td><td>{h['verified']['covisible']:.3f}</td>"
+        f"<td>{h['verified']['score']:.4f}</td><td>{h['verified'].get('geometric', math.nan):.3f}</td>"
+        f"<td>{h['verified'].get('combined', math.nan):.3g}</td><td>{h['verified']['covisible']:.3f}</td>"
         f"<td>{h['transform']['scale']:.5g}</td></tr>"
         for k, h in enumerate(result.stages.get("hypotheses", [])))
 
@@ -245,9 +246,11 @@ window.addEventListener("load", function () {{
 <h2>Photometric loss over the refinement</h2>
 {loss}<p>{loss_note}</p>
 <h2>Hypotheses</h2>
-<p>Every generator's Sim(3) hypotheses, ranked by the verifier (the share of pixels where A and T(B) show
-the same surface); the first went to refinement.</p>
-<table><tr><th>#</th><th>generator</th><th>its own score</th><th>verified</th><th>covisible</th><th>scale</th></tr>
+<p>Every generator's Sim(3) hypotheses, ranked by the verifier: the share of pixels where A and T(B) show
+the same surface (rendered), times the share of both models' centres T lays onto the other's surface (3D) plus
+0.01; the first went to refinement.</p>
+<table><tr><th>#</th><th>generator</th><th>its own score</th><th>rendered</th><th>3D</th><th>ranked by</th>
+<th>covisible</th><th>scale</th></tr>
 {hypotheses}</table>
 <h2>Keypoint correspondences used</h2>
 <p>The correspondences the keypoint generator pooled, as registration stored them, on the view pairs it

@@ -9,8 +9,8 @@ generator thought of it. Each hypothesis is also scored in 3D (geometric_agreeme
 both models' Gaussian centres that T lays onto the other's surface, normals and colours agreeing),
 and ranked by the product of the two: at a small overlap a wrong transform that paints a similar
 share of pixels rarely also lays the centres onto each other, and the other way round (wild.md:
-at overlap 0.15 the render score alone put a wrong answer first on 2 of 13 tuning pairs and within
-1.25x of the best on 9; the product on none and 4). The best hypothesis goes to the photometric
+on 13 tuning pairs at overlap 0.15 the render score alone put a wrong answer first on 2 and left the
+right one within 1.25x of a different answer on 4 more; the product: 0 and 1). The best hypothesis goes to the photometric
 refinement; its margin over the best *different* runner-up is evidence for the confidence.
 """
 
