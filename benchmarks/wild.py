@@ -345,7 +345,8 @@ def run_case(case: dict, config) -> dict:
            "seconds": seconds, "evidence": r.evidence, "timings": r.timings,
            "n_gaussians": [len(a), len(b)]}
     hyps = r.stages.get("hypotheses", [])
-    out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"]}
+    out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"],
+                          "geometric": h["verified"].get("geometric"), "transform": h["transform"]}
                          for h in hyps]
     if r.transform is not None:
         out["evidence"].update(overlap_evidence(a, b, ca, cb, r, config))

@@ -25,7 +25,7 @@ from ..fusion.fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
 from .hypotheses import Hypothesis
-from .verify import rank_hypotheses, verify
+from .verify import first_different, rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
 
 
@@ -394,7 +394,10 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                   f"({evidence['n_inliers']} keypoint inliers): the models may not overlap")
         return RegistrationResult(None, False, 0.0, reason, stages, timings, pairs=pair_list, evidence=evidence)
     best, best_v = ranked[0]
-    margin = best_v.score - (runner_up[1].score if runner_up else 0.0)
+    # each margin against its own best different answer: the render score's here, the combined one's below
+    by_render = sorted(ranked[1:], key=lambda hv: -hv[1].score)
+    k = first_different(best.transform, [h.transform for h, _ in by_render], model_b.means, extent_a)
+    margin = best_v.score - (by_render[k][1].score if k is not None else 0.0)
     # capped (1e6: no runner-up) so that registration.json stays plain JSON
     combined_ratio = min(best_v.combined / max(runner_up[1].combined, 1e-12), 1e6) if runner_up else 1e6
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
