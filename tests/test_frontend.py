@@ -264,3 +264,31 @@ def test_geometric_agreement_is_one_for_the_truth_and_zero_without_overlap_whate
     assert g_truth > 0.999
     assert g_far == 0.0
     assert g_turn < 0.5 * g_truth
+
+
+def test_each_margin_is_measured_against_its_own_best_different_answer():
+    """margins(): the render margin against the different answer with the highest render score, the
+    combined ratio against the one with the highest combined score, a duplicate of the best counting
+    for neither (the bug this guards against: the render margin taken against the combined ranking's
+    runner-up let a held-out negative through at confidence 0.53, wild.md)."""
+    from photoreg.registration.verify import GEOMETRIC_FLOOR, Verified, margins
+
+    pts = torch.as_tensor(np.random.default_rng(0).normal(size=(200, 3)))
+    best_T = Sim3.identity()
+    near = Sim3(torch.tensor(1.0, dtype=torch.float64), rotvec_to_matrix(torch.tensor([0.0, 0.0, 1e-3], dtype=torch.float64)),
+                torch.zeros(3, dtype=torch.float64))  # the same answer (0.06 deg)
+    turn = lambda a: Sim3(torch.tensor(1.0, dtype=torch.float64),  # noqa: E731
+                          rotvec_to_matrix(torch.tensor([0.0, a, 0.0], dtype=torch.float64)), torch.zeros(3, dtype=torch.float64))
+
+    def hv(T, score, geometric, name):
+        v = Verified(score, 0.5, 0.5, 0.5)
+        v.geometric = geometric
+        return Hypothesis(T, name, 0.0), v
+
+    ranked = [hv(best_T, 0.030, 0.09, "best"), hv(near, 0.040, 0.05, "duplicate"),
+              hv(turn(0.5), 0.020, 0.05, "combined runner-up"), hv(turn(1.0), 0.025, 0.01, "render runner-up")]
+    assert [h.source for h, _ in sorted(ranked, key=lambda x: -x[1].combined)][0] == "best"
+    margin, ratio = margins(ranked, pts, extent=1.0)
+    assert margin == pytest.approx(0.030 - 0.025)
+    assert ratio == pytest.approx((0.030 * (0.09 + GEOMETRIC_FLOOR)) / (0.020 * (0.05 + GEOMETRIC_FLOOR)))
+    assert margins(ranked[:2], pts, extent=1.0) == (pytest.approx(0.030), 1e6)  # no different answer

@@ -25,7 +25,7 @@ from ..fusion.fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
 from .hypotheses import Hypothesis
-from .verify import first_different, rank_hypotheses, verify
+from .verify import margins, rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
 
 
@@ -382,7 +382,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                      {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
-    ranked, runner_up = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
+    ranked, _ = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
                                         width=config.verify_width, n_views=config.verify_views,
                                         backend=config.backend, near=near_a, seed=config.seed)
     timings["verify"] = time.perf_counter() - t0
@@ -394,12 +394,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                   f"({evidence['n_inliers']} keypoint inliers): the models may not overlap")
         return RegistrationResult(None, False, 0.0, reason, stages, timings, pairs=pair_list, evidence=evidence)
     best, best_v = ranked[0]
-    # each margin against its own best different answer: the render score's here, the combined one's below
-    by_render = sorted(ranked[1:], key=lambda hv: -hv[1].score)
-    k = first_different(best.transform, [h.transform for h, _ in by_render], model_b.means, extent_a)
-    margin = best_v.score - (by_render[k][1].score if k is not None else 0.0)
-    # capped (1e6: no runner-up) so that registration.json stays plain JSON
-    combined_ratio = min(best_v.combined / max(runner_up[1].combined, 1e-12), 1e6) if runner_up else 1e6
+    margin, combined_ratio = margins(ranked, model_b.means, extent_a)
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
                         "combined_ratio": float(combined_ratio), "n_hypotheses": len(ranked)}
     evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),

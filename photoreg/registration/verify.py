@@ -205,6 +205,21 @@ def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: f
     return verified, (verified[1 + k] if k is not None else None)
 
 
+def margins(ranked: list, points: torch.Tensor, extent: float) -> tuple[float, float]:
+    """How far ranked[0] (rank_hypotheses' order) stands out, each measure against its own best
+    *different* answer: (render score minus the highest render score of a different answer, combined
+    score over the highest combined score of a different answer, capped at 1e6 so that it stays plain
+    JSON). Without a different answer: (its render score, 1e6)."""
+    best_h, best_v = ranked[0]
+    rest = ranked[1:]
+    by_render = sorted(rest, key=lambda hv: -hv[1].score)
+    k = first_different(best_h.transform, [h.transform for h, _ in by_render], points, extent)
+    margin = best_v.score - (by_render[k][1].score if k is not None else 0.0)
+    k = first_different(best_h.transform, [h.transform for h, _ in rest], points, extent)
+    ratio = min(best_v.combined / max(rest[k][1].combined, 1e-12), 1e6) if k is not None else 1e6
+    return margin, ratio
+
+
 def first_different(T: Sim3, others: list[Sim3], points: torch.Tensor, extent: float) -> int | None:
     """Index of the first of `others` that is a different answer from T (same_transform), or None."""
     return next((k for k, U in enumerate(others) if not same_transform(T, U, points, extent)), None)
