@@ -346,7 +346,8 @@ def run_case(case: dict, config) -> dict:
            "n_gaussians": [len(a), len(b)]}
     hyps = r.stages.get("hypotheses", [])
     out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"],
-                          "geometric": h["verified"].get("geometric"), "transform": h["transform"]}
+                          "geometric": h["verified"].get("geometric"),
+                          "transform": {k: h["transform"][k] for k in ("matrix", "scale")}}
                          for h in hyps]
     if r.transform is not None:
         out["evidence"].update(overlap_evidence(a, b, ca, cb, r, config))
