@@ -13,7 +13,7 @@ from photoreg.geometry.sim3 import Sim3
 from photoreg.geometry.rotation import rotvec_to_matrix
 from photoreg.model import GaussianModel
 from photoreg.registration.hypotheses import Hypothesis
-from photoreg.registration.verify import rank_hypotheses, verify
+from photoreg.registration.verify import margins, rank_hypotheses, verify
 from photoreg.registration.views import choose_viewpoints
 
 from _scenes import shell_object
@@ -89,14 +89,14 @@ def test_the_verifier_prefers_the_true_transform_among_decoys(demo_pair):
     decoys = [about_pivot([0, 0, math.radians(8)]), about_pivot([0, 0, 0], 1.15), about_pivot([math.pi, 0, 0]),
               about_pivot([0.3, -0.2, 0.5], 0.8), Sim3.identity()]
     hyps = [Hypothesis(T, f"decoy{k}", 1.0) for k, T in enumerate(decoys)] + [Hypothesis(truth, "truth", 0.0)]
-    ranked, runner_up = rank_hypotheses(d["model_a"], d["model_b"], hyps, d["cams_a"], d["cams_b"],
-                                        extent_a=float(d["meta"]["extent"]))
+    ranked = rank_hypotheses(d["model_a"], d["model_b"], hyps, d["cams_a"], d["cams_b"],
+                             extent_a=float(d["meta"]["extent"]))
     assert ranked[0][0].source == "truth"
     best = ranked[0][1]
-    # the runner-up verifies at less than half as well in the renders, and the truth lays more of the
+    # every decoy verifies at less than half as well in the renders, and the truth lays more of the
     # centres onto each other than any decoy (the same Gaussians in both parts: a large share)
-    assert runner_up is not None and runner_up[0].source != "truth"
-    assert best.score - runner_up[1].score > 0.5 * best.score > 0
+    margin, _ = margins(ranked, d["model_b"].means, float(d["meta"]["extent"]))
+    assert margin > 0.5 * best.score > 0
     assert best.geometric > max(v.geometric for h, v in ranked if h.source != "truth")
     # the truth's agreeing pixels are in the overlap: their centroid lies inside A's bounds
     lo, hi = d["model_a"].means.double().min(0).values, d["model_a"].means.double().max(0).values
@@ -275,10 +275,12 @@ def test_each_margin_is_measured_against_its_own_best_different_answer():
 
     pts = torch.as_tensor(np.random.default_rng(0).normal(size=(200, 3)))
     best_T = Sim3.identity()
-    near = Sim3(torch.tensor(1.0, dtype=torch.float64), rotvec_to_matrix(torch.tensor([0.0, 0.0, 1e-3], dtype=torch.float64)),
-                torch.zeros(3, dtype=torch.float64))  # the same answer (0.06 deg)
-    turn = lambda a: Sim3(torch.tensor(1.0, dtype=torch.float64),  # noqa: E731
-                          rotvec_to_matrix(torch.tensor([0.0, a, 0.0], dtype=torch.float64)), torch.zeros(3, dtype=torch.float64))
+
+    def turn(rotvec):
+        return Sim3(torch.tensor(1.0, dtype=torch.float64), rotvec_to_matrix(torch.tensor(rotvec, dtype=torch.float64)),
+                    torch.zeros(3, dtype=torch.float64))
+
+    near = turn([0.0, 0.0, 1e-3])  # the same answer as the best (0.06 deg)
 
     def hv(T, score, geometric, name):
         v = Verified(score, 0.5, 0.5, 0.5)
@@ -286,7 +288,8 @@ def test_each_margin_is_measured_against_its_own_best_different_answer():
         return Hypothesis(T, name, 0.0), v
 
     ranked = [hv(best_T, 0.030, 0.09, "best"), hv(near, 0.040, 0.05, "duplicate"),
-              hv(turn(0.5), 0.020, 0.05, "combined runner-up"), hv(turn(1.0), 0.025, 0.01, "render runner-up")]
+              hv(turn([0.0, 0.5, 0.0]), 0.020, 0.05, "combined runner-up"),
+              hv(turn([0.0, 1.0, 0.0]), 0.025, 0.01, "render runner-up")]
     assert [h.source for h, _ in sorted(ranked, key=lambda x: -x[1].combined)][0] == "best"
     margin, ratio = margins(ranked, pts, extent=1.0)
     assert margin == pytest.approx(0.030 - 0.025)

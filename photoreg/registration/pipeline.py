@@ -382,9 +382,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                      {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
-    ranked, _ = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
-                                        width=config.verify_width, n_views=config.verify_views,
-                                        backend=config.backend, near=near_a, seed=config.seed)
+    ranked = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
+                             width=config.verify_width, n_views=config.verify_views,
+                             backend=config.backend, near=near_a, seed=config.seed)
     timings["verify"] = time.perf_counter() - t0
     stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
                              "transform": _sim3_summary(h.transform), "verified": v.to_dict()}

@@ -10,8 +10,9 @@ both models' Gaussian centres that T lays onto the other's surface, normals and 
 and ranked by the product of the two: at a small overlap a wrong transform that paints a similar
 share of pixels rarely also lays the centres onto each other, and the other way round (wild.md:
 on 13 tuning pairs at overlap 0.15 the render score alone put a wrong answer first on 2 and left the
-right one within 1.25x of a different answer on 4 more; the product: 0 and 1). The best hypothesis goes to the photometric
-refinement; its margin over the best *different* runner-up is evidence for the confidence.
+right one within 1.25x of a different answer on 4 more; the product: 0 and 1). The best hypothesis
+goes to the photometric refinement; its margins over the best *different* answers (margins) are
+evidence for the confidence.
 """
 
 from __future__ import annotations
@@ -187,22 +188,19 @@ def geometric_agreement(model_a: GaussianModel, model_b: GaussianModel, transfor
 def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, seed: int = 0, **kw):
     """Verify every hypothesis (duplicates, the same answer from several generators, verified once),
     in the renders (verify) and in 3D (geometric_agreement); returns [(hypothesis, Verified)] best
-    first by Verified.combined, and the runner-up: the first of them that is a different answer from
-    the best (same_transform), or None."""
+    first by Verified.combined ([] when there is none). How far the best stands out: margins()."""
     verified = []
     for h in hypotheses:
         dup = next((v for g, v in verified if same_transform(g.transform, h.transform, model_b.means, extent_a,
                                                              deg=0.5, frac=0.005)), None)
         verified.append((h, dup if dup is not None else verify(model_a, model_b, h.transform, cams_a, cams_b, **kw)))
     if not verified:
-        return [], None
+        return []
     unique = list({id(v): (h, v) for h, v in verified}.values())
     for (_, v), g in zip(unique, geometric_agreement(model_a, model_b, [h.transform for h, _ in unique], seed=seed)):
         v.geometric = float(g)
     verified.sort(key=lambda hv: -hv[1].combined)
-    best_h = verified[0][0]
-    k = first_different(best_h.transform, [h.transform for h, _ in verified[1:]], model_b.means, extent_a)
-    return verified, (verified[1 + k] if k is not None else None)
+    return verified
 
 
 def margins(ranked: list, points: torch.Tensor, extent: float) -> tuple[float, float]:
