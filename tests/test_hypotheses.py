@@ -126,6 +126,24 @@ def test_features3d_is_deterministic(room_pair, room_hyps):
         assert torch.equal(h.transform.matrix(), g.transform.matrix()) and h.score == g.score
 
 
+def test_shared_clouds_give_the_same_hypotheses(room_pair, room_hyps):
+    """register() builds both clouds once and hands them to every view-free stage: the same
+    hypotheses as each stage building its own (the second implementation here)."""
+    from photoreg.registration.hypotheses import model_clouds
+    from photoreg.registration.verify import geometric_agreement
+
+    clouds = model_clouds(room_pair.a, room_pair.b, seed=0)
+    given = features3d.geometric_hypotheses(room_pair.a, room_pair.b, seed=0, clouds=clouds)
+    assert [h.score for h in given] == [h.score for h in room_hyps]
+    assert all(torch.equal(h.transform.matrix(), g.transform.matrix()) for h, g in zip(room_hyps, given))
+    own = axes.principal_axes_hypotheses(room_pair.a, room_pair.b, seed=0)
+    shared = axes.principal_axes_hypotheses(room_pair.a, room_pair.b, seed=0, clouds=clouds)
+    assert [h.score for h in shared] == [h.score for h in own]
+    Ts = [h.transform for h in room_hyps]
+    assert geometric_agreement(room_pair.a, room_pair.b, Ts, clouds=clouds) == \
+        geometric_agreement(room_pair.a, room_pair.b, Ts)
+
+
 def test_tiny_models_give_no_hypotheses(room):
     assert features3d.geometric_hypotheses(room.subset(torch.arange(5)), room) == []
 

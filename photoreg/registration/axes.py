@@ -26,9 +26,9 @@ import torch
 
 from ..geometry.sim3 import Sim3
 from .features3d import confidence
-from .hypotheses import Hypothesis, icp_sim3, model_cloud, overlap_score, sim3_distance, subsample_rate
+from .hypotheses import CLOUD_POINTS, Cloud, Hypothesis, icp_sim3, model_clouds, overlap_score, sim3_distance
 
-MAX_POINTS = 20000
+MAX_POINTS = CLOUD_POINTS
 TRIM = 0.1  # fraction of points farthest (Mahalanobis) from the centre left out of the frame (floaters)
 ICP_POINTS = 1500
 AXIS_RATIO = 1.5  # eigenvalue ratio (after scale) under which two axes may be swapped
@@ -99,17 +99,17 @@ def axis_seeds(ca, eva, Ea, cb, evb, Eb, axis_ratio: float = AXIS_RATIO, angle_s
 
 
 def principal_axes_hypotheses(model_a, model_b, *, max_hypotheses: int = 8, seed: int = 0,
-                              min_score: float | None = None) -> list[Hypothesis]:
+                              min_score: float | None = None,
+                              clouds: tuple[Cloud, Cloud] | None = None) -> list[Hypothesis]:
     """Sim(3) hypotheses mapping model_b into model_a's frame from centroids and principal axes.
 
     Returns up to max_hypotheses, best first by score (the symmetric inlier fraction after ICP, see
     the module docstring); [] when a model has fewer than 10 usable Gaussians, or when min_score is
-    given and nothing reaches it. Deterministic for a given seed."""
+    given and nothing reaches it. Deterministic for a given seed. clouds: as features3d's."""
     import time
 
     t0 = time.perf_counter()
-    rate = subsample_rate([model_a, model_b], MAX_POINTS)
-    a, b = model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
+    a, b = clouds or model_clouds(model_a, model_b, seed=seed, max_points=MAX_POINTS)
     if len(a) < 10 or len(b) < 10:
         return []
     ca, eva, Ea = principal_frame(a.points)

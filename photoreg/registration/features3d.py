@@ -43,10 +43,10 @@ import numpy as np
 import torch
 
 from ..geometry.sim3 import Sim3, umeyama
-from .hypotheses import (Cloud, Hypothesis, icp_sim3, model_cloud, overlap_score, sim3_distance,
+from .hypotheses import (CLOUD_POINTS, Cloud, Hypothesis, icp_sim3, model_clouds, overlap_score, sim3_distance,
                          subsample_rate)
 
-MAX_SUPPORT = 20000  # support points per model at most
+MAX_SUPPORT = CLOUD_POINTS  # support points per model at most (hypotheses.model_clouds)
 MAX_KEYPOINTS = 4000  # descriptor keypoints per model at most
 NEIGHBOURS = (16, 64, 256)  # descriptor neighbourhood sizes (points)
 COLOUR_WEIGHT = 2.0  # weight of the colour block against the (unit-norm) geometric blocks
@@ -259,19 +259,20 @@ def _ransac(pa, na, pb, nb, w, unit_a, unit_b, rng, *, samples=RANSAC_SAMPLES, i
 
 
 def geometric_hypotheses(model_a, model_b, *, max_hypotheses: int = 5, seed: int = 0,
-                         min_score: float | None = None) -> list[Hypothesis]:
+                         min_score: float | None = None, clouds: tuple[Cloud, Cloud] | None = None) -> list[Hypothesis]:
     """Sim(3) hypotheses mapping model_b into model_a's frame from 3D descriptors of the Gaussians.
 
     Returns at most max_hypotheses, best first (score = symmetric inlier fraction after ICP, see the
     module docstring; below FAILURE_SCORE means "no consistent alignment found"). Returns [] when there
     are too few points or correspondences, or when min_score is given and nothing reaches it.
-    Deterministic for a given seed."""
+    Deterministic for a given seed. clouds: hypotheses.model_clouds(model_a, model_b, seed=seed), when
+    the caller has built them already."""
     import time
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     rate = subsample_rate([model_a, model_b], MAX_SUPPORT)
-    ca, cb = model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
+    ca, cb = clouds or model_clouds(model_a, model_b, seed=seed, max_points=MAX_SUPPORT)
     if len(ca) < 10 or len(cb) < 10:
         return []
     ka = np.sort(rng.choice(len(ca), min(MAX_KEYPOINTS, len(ca)), replace=False))

@@ -85,6 +85,17 @@ def subsample_rate(models, max_points: int) -> float:
     return min(1.0, max_points / max(n, 1))
 
 
+CLOUD_POINTS = 20000  # points per model at most in the clouds the view-free stages share
+
+
+def model_clouds(model_a, model_b, *, seed: int = 0, max_points: int = CLOUD_POINTS) -> tuple[Cloud, Cloud]:
+    """Both models' clouds as every view-free stage uses them (features3d, axes, the verifier's 3D
+    agreement): one subsampling rate for both, seeds seed (A) and seed + 1 (B). Built once per
+    registration and handed to each stage; each stage builds the same clouds itself when not given them."""
+    rate = subsample_rate([model_a, model_b], max_points)
+    return model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
+
+
 def model_cloud(model, *, rate: float = 1.0, seed: int = 0, smooth_k: int = 16) -> Cloud:
     """A random subset (fraction `rate`, deterministic in seed) of a model's finite Gaussians as a cloud.
 

@@ -24,7 +24,7 @@ from ..progress import progress_bar
 from ..fusion.fuse import fuse, fusion_mode
 from .refine import refine
 from .scale import depth_ratio_rescale
-from .hypotheses import Hypothesis
+from .hypotheses import Hypothesis, model_clouds
 from .verify import margins, rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
 
@@ -149,15 +149,16 @@ def _cameras_for(model, cameras, config, name):
 
 
 def _generator(name: str):
-    """A Sim(3) hypothesis generator that needs no views: f(model_a, model_b, seed) -> [Hypothesis]."""
+    """A Sim(3) hypothesis generator that needs no views: f(model_a, model_b, seed, clouds) -> [Hypothesis]
+    (clouds: hypotheses.model_clouds(model_a, model_b, seed=seed), or None to build them)."""
     if name == "features3d":
         from .features3d import geometric_hypotheses
 
-        return lambda a, b, seed: geometric_hypotheses(a, b, seed=seed)
+        return lambda a, b, seed, clouds=None: geometric_hypotheses(a, b, seed=seed, clouds=clouds)
     if name == "axes":
         from .axes import principal_axes_hypotheses
 
-        return lambda a, b, seed: principal_axes_hypotheses(a, b)
+        return lambda a, b, seed, clouds=None: principal_axes_hypotheses(a, b, seed=seed, clouds=clouds)
     raise ValueError(f"unknown hypothesis generator {name!r} (choose from {', '.join(GENERATORS)})")
 
 
@@ -241,29 +242,32 @@ CONFIDENCE_TERMS = {
 
 
 def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfig, extent_a: float,
-                    near_a: float) -> dict:
+                    near_a: float, clouds=None) -> dict:
     """How well B's mirror image fits A, against B itself: both verified at A's own viewpoints and in
     3D (verify.Verified.combined, as hypotheses are ranked), the mirror under the best of the
     view-free generators' hypotheses for it. ratio = mirror / B; a part and its mirror image cannot
     both fit, so ratio >= 1 says the evidence does not know which one it saw (wild.md: a real object
-    against its own mirror image registered at 0.515)."""
+    against its own mirror image registered at 0.515). clouds: register()'s hypotheses.model_clouds."""
     from ..geometry.transform import mirror_model
+    from .hypotheses import CLOUD_POINTS, model_cloud, model_clouds, subsample_rate
     from .verify import geometric_agreement
 
     mirror = mirror_model(model_b)
+    ca, cb = clouds or model_clouds(model_a, model_b, seed=config.seed)
+    cm = model_cloud(mirror, rate=subsample_rate([model_a, mirror], CLOUD_POINTS), seed=config.seed + 1)
     found = []
     for name in config.generators:
         if name == "keypoints":
             continue
         try:
-            found += _generator(name)(model_a, mirror, config.seed)
+            found += _generator(name)(model_a, mirror, config.seed, (ca, cm))
         except (ArithmeticError, np.linalg.LinAlgError):
             pass
     kw = dict(width=config.verify_width, n_views=config.verify_views, backend=config.backend, near=near_a)
     # A's viewpoints for both halves (B's cameras cannot be mirrored into proper cameras)
     own = verify(model_a, model_b, T, cams_a, [T.inverse().apply_to_camera(c) for c in cams_a], **kw)
-    own.geometric = geometric_agreement(model_a, model_b, [T], seed=config.seed)[0]
-    geometric = geometric_agreement(model_a, mirror, [h.transform for h in found], seed=config.seed) if found else []
+    own.geometric = geometric_agreement(model_a, model_b, [T], clouds=(ca, cb))[0]
+    geometric = geometric_agreement(model_a, mirror, [h.transform for h in found], clouds=(ca, cm)) if found else []
     best, best_source = None, None
     for h, g in zip(found, geometric):
         v = verify(model_a, mirror, h.transform, cams_a, [h.transform.inverse().apply_to_camera(c) for c in cams_a],
@@ -360,13 +364,16 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                           "inlier_ratio": float(coarse.inlier_ratio)}))
     evidence = {"n_inliers": int(coarse.n_inliers) if coarse else 0,
                 "inlier_ratio": float(coarse.inlier_ratio) if coarse else 0.0}
+    t0 = time.perf_counter()
+    clouds = model_clouds(model_a, model_b, seed=config.seed)  # for every view-free stage
+    timings["clouds"] = time.perf_counter() - t0
     for name in config.generators:
         if name == "keypoints":
             continue
         t0 = time.perf_counter()
         _log(config, f"hypotheses from {name}")
         try:
-            found = _generator(name)(model_a, model_b, config.seed)
+            found = _generator(name)(model_a, model_b, config.seed, clouds)
         except (ArithmeticError, np.linalg.LinAlgError) as e:  # a generator may fail on a pair: the others go on
             found = []
             stages.setdefault("generator_failures", {})[name] = f"{type(e).__name__}: {e}"
@@ -384,7 +391,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     _log(config, f"verifying {len(hypotheses)} hypotheses")
     ranked = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
                              width=config.verify_width, n_views=config.verify_views,
-                             backend=config.backend, near=near_a, seed=config.seed)
+                             backend=config.backend, near=near_a, seed=config.seed, clouds=clouds)
     timings["verify"] = time.perf_counter() - t0
     stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
                              "transform": _sim3_summary(h.transform), "verified": v.to_dict()}
@@ -496,7 +503,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     # (needs a view-free generator: B's mirror image has no cameras of its own)
     if config.min_confidence <= conf < config.chirality_below and any(g != "keypoints" for g in config.generators):
         t0 = time.perf_counter()
-        stages["chirality"] = chirality_check(model_a, model_b, T_final, cams_a, config, extent_a, near_a)
+        stages["chirality"] = chirality_check(model_a, model_b, T_final, cams_a, config, extent_a, near_a, clouds)
         timings["chirality"] = time.perf_counter() - t0
         evidence["mirror_ratio"] = stages["chirality"]["ratio"]
         conf, weakest = confidence_from(evidence)

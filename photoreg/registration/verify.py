@@ -170,25 +170,27 @@ GEOMETRIC_FLOOR = 0.01
 
 
 def geometric_agreement(model_a: GaussianModel, model_b: GaussianModel, transforms: list[Sim3], *,
-                        seed: int = 0) -> list[float]:
+                        seed: int = 0, clouds=None) -> list[float]:
     """Per transform T, the symmetric share of A's and T(B)'s Gaussian centres that lie on the other's
     surface (hypotheses.overlap_score: a centre of the other within 3 of A's units, normals agreeing
     to |cos| >= 0.8, RGB within 0.1), on both models' clouds as features3d builds them. Scale-free, in
-    [0, 1]; 0 for every T when a model has too few usable Gaussians."""
+    [0, 1]; 0 for every T when a model has too few usable Gaussians. clouds: hypotheses.model_clouds'
+    (model_a, model_b, seed=seed), when the caller has built them already."""
     from .features3d import MAX_SUPPORT, SCORE_UNITS
-    from .hypotheses import model_cloud, overlap_score, subsample_rate
+    from .hypotheses import model_clouds, overlap_score
 
-    rate = subsample_rate([model_a, model_b], MAX_SUPPORT)
-    ca, cb = model_cloud(model_a, rate=rate, seed=seed), model_cloud(model_b, rate=rate, seed=seed + 1)
+    ca, cb = clouds or model_clouds(model_a, model_b, seed=seed, max_points=MAX_SUPPORT)
     if len(ca) < 10 or len(cb) < 10:
         return [0.0] * len(transforms)
     return [overlap_score(ca, cb, T, units=SCORE_UNITS, seed=seed)["fraction"] for T in transforms]
 
 
-def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, seed: int = 0, **kw):
+def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: float, seed: int = 0, clouds=None,
+                    **kw):
     """Verify every hypothesis (duplicates, the same answer from several generators, verified once),
-    in the renders (verify) and in 3D (geometric_agreement); returns [(hypothesis, Verified)] best
-    first by Verified.combined ([] when there is none). How far the best stands out: margins()."""
+    in the renders (verify) and in 3D (geometric_agreement, on `clouds` when given); returns
+    [(hypothesis, Verified)] best first by Verified.combined ([] when there is none). How far the best
+    stands out: margins()."""
     verified = []
     for h in hypotheses:
         dup = next((v for g, v in verified if same_transform(g.transform, h.transform, model_b.means, extent_a,
@@ -197,7 +199,8 @@ def rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, *, extent_a: f
     if not verified:
         return []
     unique = list({id(v): (h, v) for h, v in verified}.values())
-    for (_, v), g in zip(unique, geometric_agreement(model_a, model_b, [h.transform for h, _ in unique], seed=seed)):
+    for (_, v), g in zip(unique, geometric_agreement(model_a, model_b, [h.transform for h, _ in unique], seed=seed,
+                                                        clouds=clouds)):
         v.geometric = float(g)
     verified.sort(key=lambda hv: -hv[1].combined)
     return verified
