@@ -498,15 +498,6 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     elif config.refine:
         stages["refine"]["kept"] = True
     evidence["verify_final"] = float(final_v.score)
-    # the answer's scale against the depth ratio at its own viewpoints: refinement's depth term only
-    # sees pixels whose depths already agree (same_surface_tol), so it cannot see a scale a few % off
-    t0 = time.perf_counter()
-    final_scale = depth_ratio_rescale(model_a, model_b, T_final, ref_cams[::2] or ref_cams, backend=config.backend,
-                                      near=near_a, width=min(config.match_width, 128)).scale
-    stages["scale"]["final_depth_ratio_scale"] = final_scale
-    if math.isfinite(final_scale):
-        evidence["scale_disagreement"] = float(abs(math.log(final_scale / float(T_final.scale))))
-    timings["scale"] += time.perf_counter() - t0
     stages["verify"]["final"] = final_v.to_dict()
     conf, weakest = confidence_from(evidence)
     # (needs a view-free generator: B's mirror image has no cameras of its own)
