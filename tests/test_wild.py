@@ -144,3 +144,43 @@ def test_low_texture_room_keeps_one_colour_per_surface_and_height():
         assert torch.equal(flat.sh[m, 1:], flat.sh[m, 1:][:1].expand_as(flat.sh[m, 1:]))
     floor = meta["labels"] == meta["label_names"].index("floor")
     assert float((C0 * scene.sh[floor, 0]).std(0).max()) > 0.02  # the room it came from is textured
+
+
+def _benchmark_script(name):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / name
+    spec = importlib.util.spec_from_file_location(name.removesuffix(".py") + "_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_peer_rows_are_counted_as_photoregs_are():
+    """benchmarks/peers.py: a peer's flagged result is no reported success, and its table counts
+    successes, wrong and false successes, unfinished runs and medians as counted here by hand."""
+    peers = _benchmark_script("peers.py")
+    assert peers.peer_success({"converged": True, "info": {}})
+    assert not peers.peer_success({"converged": True, "info": {"ambiguous": True}})
+    assert not peers.peer_success({"converged": True, "info": {"success": False}})
+    assert not peers.peer_success({"converged": False, "info": {}})
+    good = {"rot_deg": 0.4, "trans_pct": 0.2, "scale_pct": 0.3}
+    bad = {"rot_deg": 5.0, "trans_pct": 0.2, "scale_pct": 0.3}  # outside wild.py's 2 deg: a wrong success
+    pos = dict(kind="wild", overlap=0.3, split="holdout")
+    rows = [dict(pos, id="w1", reported_success=True, errors=good, seconds=5.0, reason="ok"),
+            dict(pos, id="w2", reported_success=True, errors=bad, seconds=7.0, reason="ok"),
+            dict(pos, id="w3", reported_success=False, errors=None, seconds=600.0, reason="timeout after 600 s"),
+            dict(kind="negative", negative="mirror", split="tune", id="n1", reported_success=True, errors=None,
+                 seconds=3.0, reason="ok")]
+    ours = {"w1": dict(pos, reported_success=True, errors=dict(good, rot_deg=0.2)),
+            "w2": dict(pos, reported_success=True, errors=dict(good, rot_deg=1.0)),
+            "w3": dict(pos, reported_success=False, errors=bad),
+            "n1": dict(kind="negative", reported_success=False, errors=None)}
+    md = peers.markdown(rows, ours, {"spec": "peer==1", "version": "1", "init": "x", "timeout": 600.0, "machine": "m"})
+    table = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")]
+             for ln in md.splitlines() if ln.startswith("| wild") or ln.startswith("| negative")}
+    # kind, overlap, split, n, ours ok, peer ok, ours wrong, peer wrong, ours median rot, peer median rot (its
+    # successes, then all its answers), s, unfinished
+    assert table["wild"] == ["wild", "0.3", "holdout", "3", "2/3", "1/3", "0", "1", "0.600", "0.400", "2.700",
+                             "7.0", "1"]
+    assert table["negative"][4:8] == ["-", "-", "0", "1"]
