@@ -220,6 +220,8 @@ def main(argv=None):
     stored = json.loads(path.read_text()) if path.is_file() else {"rows": [], "meta": {}}
     done = {} if args.fresh else {(r["id"], r["init"]): r for r in stored["rows"]}
     meta = stored.get("meta") or {}
+    if args.report_only and not meta:
+        raise SystemExit(f"peers.py: nothing to report: {path} holds no run (run without --report-only first)")
     if not args.report_only:
         py, version = install(args.peer, Path(args.venv))
         meta = {"spec": args.peer, "version": version, "init": args.init, "timeout": args.timeout,
