@@ -55,17 +55,19 @@ print(json.dumps({"T": r.T.detach().cpu().double().tolist(), "scale": float(r.sc
 
 
 def install(spec: str, venv: Path) -> tuple[Path, str]:
-    """(the venv's python, the installed version), installing spec when the venv lacks it."""
+    """(the venv's python, the installed version), installing spec into the venv itself when it is not
+    there yet (a copy in the system site-packages, e.g. from photoreg's `bench` extra, does not count)."""
     py = venv / "bin" / "python"
     name = spec.split("=")[0].split("<")[0].split(">")[0]
     if not py.is_file():
         subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-    probe = [str(py), "-c", f"import importlib.metadata as m; print(m.version({name!r}))"]
+    probe = [str(py), "-c", f"import importlib.metadata as m; d = m.distribution({name!r}); "
+             "print(d.version, d.locate_file(''))"]
     got = subprocess.run(probe, capture_output=True, text=True)
-    if got.returncode != 0:
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", spec], check=True)
+    if got.returncode != 0 or not got.stdout.split()[-1].startswith(str(venv.resolve())):
+        subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--ignore-installed", spec], check=True)
         got = subprocess.run(probe, capture_output=True, text=True, check=True)
-    return py, got.stdout.strip()
+    return py, got.stdout.split()[0]
 
 
 def peer_success(out: dict) -> bool:
@@ -223,7 +225,10 @@ def main(argv=None):
     if args.report_only and not meta:
         raise SystemExit(f"peers.py: nothing to report: {path} holds no run (run without --report-only first)")
     if not args.report_only:
-        py, version = install(args.peer, Path(args.venv))
+        try:
+            py, version = install(args.peer, Path(args.venv))
+        except (subprocess.CalledProcessError, OSError) as e:
+            raise SystemExit(f"peers.py: could not install {args.peer} into {args.venv}: {e}")
         meta = {"spec": args.peer, "version": version, "init": args.init, "timeout": args.timeout,
                 "machine": wild.machine_line(), "convention_check": convention_check(py, args.init)}
         ns = argparse.Namespace(seeds=args.seeds, overlaps=args.overlaps, kinds=args.kinds, ablations="",
