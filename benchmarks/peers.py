@@ -88,28 +88,35 @@ def case_models(case: dict):
     return a, b, truth
 
 
-def run_case(case: dict, py: Path, init: str, timeout: float) -> dict:
+def run_peer(py: Path, a, b, init: str, timeout: float | None = None) -> tuple[dict | None, str, float]:
+    """Both models written as .ply files, the peer run on them in its own process: (its JSON output or
+    None, why not, process wall seconds). Raises subprocess.TimeoutExpired past the timeout."""
     from photoreg.io import save_model
 
-    a, b, truth = case_models(case)
-    row = {**case, "init": init}
     with tempfile.TemporaryDirectory() as tmp:
         pa, pb = Path(tmp) / "a.ply", Path(tmp) / "b.ply"
         save_model(a, pa)
         save_model(b, pb)
         t0 = time.perf_counter()
-        try:
-            p = subprocess.run([str(py), "-c", RUNNER, str(pa), str(pb), init], capture_output=True, text=True,
-                               timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {**row, "reported_success": False, "reason": f"timeout after {timeout:.0f} s",
-                    "seconds": time.perf_counter() - t0, "errors": None}
+        p = subprocess.run([str(py), "-c", RUNNER, str(pa), str(pb), init], capture_output=True, text=True,
+                           timeout=timeout)
         wall = time.perf_counter() - t0
     line = next((ln for ln in reversed(p.stdout.splitlines()) if ln.startswith("{")), None)
     if p.returncode != 0 or line is None:
-        tail = (p.stderr.strip().splitlines() or ["?"])[-1]
-        return {**row, "reported_success": False, "reason": f"crash: {tail[:200]}", "seconds": wall, "errors": None}
-    out = json.loads(line)
+        return None, f"crash: {(p.stderr.strip().splitlines() or ['?'])[-1][:200]}", wall
+    return json.loads(line), "", wall
+
+
+def run_case(case: dict, py: Path, init: str, timeout: float) -> dict:
+    a, b, truth = case_models(case)
+    row = {**case, "init": init}
+    try:
+        out, why, wall = run_peer(py, a, b, init, timeout)
+    except subprocess.TimeoutExpired:
+        return {**row, "reported_success": False, "reason": f"timeout after {timeout:.0f} s", "seconds": timeout,
+                "errors": None}
+    if out is None:
+        return {**row, "reported_success": False, "reason": why, "seconds": wall, "errors": None}
     row.update(reported_success=peer_success(out), reason="ok" if peer_success(out) else "flagged or not converged",
                seconds=out["seconds"], process_seconds=wall, converged=out["converged"], info=out["info"],
                transform={"matrix": out["T"], "scale": out["scale"]})
@@ -127,7 +134,7 @@ def convention_check(py: Path, init: str) -> dict:
     from photoreg.geometry.rotation import rotvec_to_matrix
     from photoreg.geometry.sim3 import Sim3
     from photoreg.geometry.transform import transform_model
-    from photoreg.io import load_model, save_model
+    from photoreg.io import load_model
 
     m = load_model(wild.DATA / wild.WILD["leica"])
     ext = wild.robust_extent(m.means)
@@ -137,17 +144,9 @@ def convention_check(py: Path, init: str) -> dict:
         G = Sim3(torch.tensor(s, dtype=torch.float64), rotvec_to_matrix(axis / axis.norm() * math.radians(30.0)),
                  torch.tensor([0.1, 0.2, -0.1], dtype=torch.float64) * ext)
         b = transform_model(m, G)
-        with tempfile.TemporaryDirectory() as tmp:
-            pa, pb = Path(tmp) / "a.ply", Path(tmp) / "b.ply"
-            save_model(m, pa)
-            save_model(b, pb)
-            p = subprocess.run([str(py), "-c", RUNNER, str(pa), str(pb), init], capture_output=True, text=True)
-        line = next((ln for ln in reversed(p.stdout.splitlines()) if ln.startswith("{")), None)
-        if line is None:
-            out[name] = None
-            continue
-        o = json.loads(line)
-        out[name] = wild.errors(wild._sim3_of({"matrix": o["T"], "scale": o["scale"]}), G.inverse(), b.means, ext)
+        o, _, _ = run_peer(py, m, b, init)
+        out[name] = None if o is None else wild.errors(wild._sim3_of({"matrix": o["T"], "scale": o["scale"]}),
+                                                        G.inverse(), b.means, ext)
     return out
 
 

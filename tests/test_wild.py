@@ -59,13 +59,7 @@ def test_the_mirror_image_fits_better_only_when_b_is_a_mirror_image(model):
 
 
 def _wild_script():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "wild.py"
-    spec = importlib.util.spec_from_file_location("wild_benchmark", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _benchmark_script("wild.py")
 
 
 def test_sector_truths_map_each_sector_back_onto_the_source_model(model):
