@@ -55,7 +55,8 @@ import photoreg  # noqa: E402,F401
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from photoreg.eval.pairs import errors, make_pair, mirrored, perturb, Perturbation, random_sim3, robust_extent  # noqa: E402
+from photoreg.eval.pairs import (correspondence_floor, errors, make_pair, mirrored, perturb, Perturbation,  # noqa: E402
+                                 random_sim3, robust_extent)
 from photoreg.geometry.sim3 import Sim3  # noqa: E402
 from photoreg.geometry.transform import transform_model  # noqa: E402
 from photoreg.io import load_model  # noqa: E402
@@ -97,10 +98,33 @@ def cameras_for_part(cams, means_part, means_other):
     return out
 
 
+def wild_pair(source, overlap, seed, perturbation: Perturbation | None = None):
+    return make_pair(load_model(DATA / WILD[source]), overlap, seed, perturbation=perturbation)
+
+
 def wild_case(source, overlap, seed, perturbation: Perturbation | None = None):
-    m = load_model(DATA / WILD[source])
-    p = make_pair(m, overlap, seed, perturbation=perturbation)
+    p = wild_pair(source, overlap, seed, perturbation)
     return p.a, p.b, None, None, p.truth
+
+
+def floor_errors(case: dict) -> dict | None:
+    """Errors of pairs.correspondence_floor on a wild or ablation case (None for other kinds): what an
+    estimator that knew which Gaussians correspond would get, i.e. what the perturbation leaves open."""
+    if case["kind"] not in ("wild", "ablation"):
+        return None
+    pert = Perturbation(**ABLATIONS[case["pairing"]]) if case["kind"] == "ablation" else None
+    p = wild_pair(case["source"], case["overlap"], case["seed"], pert)
+    return errors(correspondence_floor(p), p.truth, p.b.means, robust_extent(p.a.means))
+
+
+def add_floors(rows) -> int:
+    """Fill in floor_errors where a row lacks it (rows run before it was recorded); returns how many."""
+    n = 0
+    for r in rows:
+        if "floor_errors" not in r and r["kind"] in ("wild", "ablation"):
+            r["floor_errors"] = floor_errors(r)
+            n += 1
+    return n
 
 
 def demo_case(overlap, seed, cameras: bool):
@@ -355,6 +379,8 @@ def run_case(case: dict, config) -> dict:
         ext = robust_extent(a.means)
         out["errors"] = errors(r.transform, truth, b.means, ext)
         out["hypothesis_errors"] = [errors(_sim3_of(h["transform"]), truth, b.means, ext) for h in hyps]
+    if case["kind"] in ("wild", "ablation"):
+        out["floor_errors"] = floor_errors(case)
     return out
 
 
@@ -378,8 +404,9 @@ def summarise(rows):
                "cameras" if r["cameras"] else "no cameras")
         groups.setdefault(key, []).append(r)
     lines = ["| split | kind | overlap | cameras | n | success | wrong success | median rot deg | p90 rot deg | "
-             "p90 trans % | p90 scale % | within 0.3 deg/0.5 %/0.5 % | median time s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "p90 trans % | p90 scale % | within 0.3 deg/0.5 %/0.5 % | median time s | "
+             "floor: median / p90 rot deg |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(groups):
         g = groups[key]
         ok = [r for r in g if r["reported_success"] and _within(r["errors"], OK)]
@@ -388,9 +415,11 @@ def summarise(rows):
         tr = [r["errors"]["trans_pct"] for r in ok]
         sc = [r["errors"]["scale_pct"] for r in ok]
         tight = [r for r in ok if _within(r["errors"], (0.3, 0.5, 0.5))]
+        floor = [r["floor_errors"]["rot_deg"] for r in g if r.get("floor_errors")]  # every case, not only successes
+        floor_cell = f"{_pct(floor, 50):.3f} / {_pct(floor, 90):.3f}" if floor else "-"
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(g)} | {len(ok)}/{len(g)} | {len(wrong)} | "
                      f"{_pct(rot, 50):.3f} | {_pct(rot, 90):.3f} | {_pct(tr, 90):.3f} | {_pct(sc, 90):.3f} | "
-                     f"{len(tight)}/{len(g)} | {_pct([r['seconds'] for r in g], 50):.1f} |")
+                     f"{len(tight)}/{len(g)} | {_pct([r['seconds'] for r in g], 50):.1f} | {floor_cell} |")
     return lines
 
 
@@ -462,7 +491,10 @@ def markdown(rows, machine) -> str:
            f"Machine: {machine}. Cases: {len(rows)}. Success: reported success and within 2 deg / 2 % / 2 % of "
            "the truth; errors over the successes. See the script's docstring for how pairs are made, and which "
            "cases were used to choose parameters (split 'tune'); which 'holdout' rows had been seen before "
-           "a choice is stated below the tables.", "",
+           "a choice is stated below the tables. Floor (perturbed pairs only): the rotation error of Umeyama on "
+           "the Gaussians both parts kept from the same source Gaussian (pairs.correspondence_floor), over every "
+           "case of the row: what the perturbation leaves undetermined even to an estimator that knew the "
+           "correspondences, which photoreg does not.", "",
            "## Positive pairs", ""] + summarise(rows) + ["", "## Negative pairs", ""] + negatives(rows) + \
           ["", "## Confidence calibration (every case)", ""] + calibration(rows) + \
           ["", "## Which generator found it", ""] + generators(rows) + [""]
@@ -521,7 +553,7 @@ def main(argv=None):
             os.replace(tmp, path)
     rows = list(done.values())
     rescore(rows)
-    if args.merge:
+    if add_floors(rows) or args.merge:
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
         os.replace(tmp, path)

@@ -39,7 +39,7 @@ class Pair:
     b: GaussianModel  # part B, moved by truth.inverse()
     truth: Sim3  # maps b into a's frame
     overlap: float
-    index_a: np.ndarray  # indices into the source model
+    index_a: np.ndarray  # row k of `a` is the source model's Gaussian index_a[k] (after any drop)
     index_b: np.ndarray
 
 
@@ -75,6 +75,12 @@ def cut_indices(model: GaussianModel, overlap: float, rng: np.random.Generator, 
 
 def perturb(model: GaussianModel, rng: np.random.Generator, extent: float, p: Perturbation) -> GaussianModel:
     """A copy of `model` with p.drop of its Gaussians removed and noise on the rest (see Perturbation)."""
+    return perturb_indexed(model, rng, extent, p)[0]
+
+
+def perturb_indexed(model: GaussianModel, rng: np.random.Generator, extent: float,
+                    p: Perturbation) -> tuple[GaussianModel, np.ndarray]:
+    """perturb(), and the rows of `model` that were kept (row k of the copy is model's keep[k])."""
     n = len(model)
     keep = np.sort(rng.permutation(n)[: max(1, int(round(n * (1 - p.drop))))])
     m = model.subset(torch.as_tensor(keep)).detach().clone()
@@ -90,7 +96,7 @@ def perturb(model: GaussianModel, rng: np.random.Generator, extent: float, p: Pe
         log_scales=m.log_scales + noise((k, 3), p.log_scale_sigma),
         opacity_logits=m.opacity_logits + noise((k,), p.opacity_sigma),
         sh=sh,
-    )
+    ), keep
 
 
 def make_pair(model: GaussianModel, overlap: float, seed: int, *, independent: bool = True,
@@ -102,10 +108,24 @@ def make_pair(model: GaussianModel, overlap: float, seed: int, *, independent: b
     a, b = model.subset(torch.as_tensor(ia)), model.subset(torch.as_tensor(ib))
     if independent:
         p = perturbation or Perturbation()
-        a, b = perturb(a, rng, extent, p), perturb(b, rng, extent, p)
+        (a, ka), (b, kb) = perturb_indexed(a, rng, extent, p), perturb_indexed(b, rng, extent, p)
+        ia, ib = ia[ka], ib[kb]
     truth = random_sim3(rng, extent, scale_range)  # maps moved B back into A's frame
     b_moved = transform_model(b, truth.inverse())
     return Pair(a.detach(), b_moved.detach(), truth, overlap, ia, ib)
+
+
+def correspondence_floor(pair: Pair) -> Sim3 | None:
+    """The transform an estimator that knew which Gaussians correspond would find: Umeyama on the
+    Gaussians both parts kept from the same source Gaussian (their perturbed means). Not available
+    to photoreg; it measures how much the perturbation itself leaves undetermined (None: fewer than
+    3 shared). Its scale is biased low by the noise on B's means (errors in the variables)."""
+    from ..geometry.sim3 import umeyama
+
+    _, ra, rb = np.intersect1d(pair.index_a, pair.index_b, return_indices=True)
+    if len(ra) < 3:
+        return None
+    return umeyama(pair.b.means[torch.as_tensor(rb)].double(), pair.a.means[torch.as_tensor(ra)].double())
 
 
 def errors(estimate: Sim3 | None, truth: Sim3, points_b: torch.Tensor, extent_a: float) -> dict:
