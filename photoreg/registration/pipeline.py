@@ -22,7 +22,7 @@ from ..geometry.sim3 import Sim3
 from ..model import GaussianModel
 from ..progress import progress_bar
 from ..fusion.fuse import fuse, fusion_mode
-from .refine import refine
+from .refine import GeometryTerm, refine
 from .scale import depth_ratio_rescale
 from .hypotheses import Hypothesis, model_clouds
 from .verify import margins, rank_hypotheses, verify
@@ -50,6 +50,10 @@ class RegistrationConfig:
     refine_views: int = 10
     depth_weight: float = 5.0  # weight of the relative-depth residual in refinement (0: colour only, as the paper)
     same_surface_tol: tuple = (0.03, 0.015, 0.01)  # per refinement level: compare pixels whose depths agree within this (0: all)
+    # weight of the point-to-plane residuals between the models' centres in refinement, each block
+    # standardised by its spread (refine.GeometryTerm; 0: renders only). 1 against 0 on wild.py's tune
+    # split: demo median rotation 0.095 -> 0.065 deg, leica's unchanged (0.377 -> 0.371)
+    geometry_weight: float = 1.0
     min_confidence: float = 0.5
     # below this confidence, also register B's mirror image: where it fits A as well as B, the evidence
     # cannot tell the object from its mirror image and registration fails (0: never)
@@ -445,7 +449,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
             ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
                          max_iters=config.refine_iters, backend=config.backend, near=near_a,
                          depth_weight=config.depth_weight, same_surface_tol=config.same_surface_tol,
-                         progress=report)
+                         geometry=GeometryTerm(*clouds, config.geometry_weight, seed=config.seed)
+                         if config.geometry_weight > 0 else None, progress=report)
         levels = {}
         for width, _, loss in ref.history:
             levels.setdefault(width, []).append(loss)

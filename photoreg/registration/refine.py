@@ -43,6 +43,80 @@ def delta_sim3(theta: torch.Tensor, pivot: torch.Tensor, extent: float) -> Sim3:
     return Sim3(s, R, pivot - s * (R @ pivot) + extent * theta[4:7])
 
 
+class GeometryTerm:
+    """Point-to-plane residuals between the two models' Gaussian centres, added to the photometric
+    objective: the renders alone let a pose drift where the two models' images agree about little but
+    colour, the centres say where the surfaces are.
+
+    Pairs are fixed per level, like the pixel mask: nearest neighbours in both directions between A's
+    cloud and B's moved by the level's start, within `units` of A's spacing, normals agreeing to
+    |cos| >= normal_cos (as hypotheses.icp_sim3). Each block is standardised by its own spread at the
+    level's start (median absolute deviation of the pair distances, in A's spacings, against that of the
+    pixel residuals), so a pair counts about as much as a pixel, times `weight`: the centres weigh
+    where they agree closely (surfels on one surface) and little where they are noisy (position noise,
+    round Gaussians whose smallest axis is no normal). benchmarks/results/wild.md: weight 1 against 0
+    on the tune split."""
+
+    def __init__(self, cloud_a, cloud_b, weight: float = 1.0, *, units: float = 3.0, normal_cos: float = 0.8,
+                 max_points: int = 4000, seed: int = 0):
+        self.a, self.b, self.weight = cloud_a, cloud_b, float(weight)
+        self.units, self.normal_cos = units, normal_cos
+        rng = np.random.default_rng(seed)
+        pick = (lambda n: np.arange(n) if n <= max_points else np.sort(rng.choice(n, max_points, replace=False)))
+        self.ia, self.ib = pick(len(cloud_a)), pick(len(cloud_b))
+        self.x = self.q = self.m = None
+        self.spread, self.gain = 1.0, 1.0
+
+    def pair(self, base: Sim3) -> int:
+        """Fix the pairs at `base` (B -> A) and measure their spread; returns how many."""
+        from scipy.spatial import cKDTree
+
+        from .hypotheses import _pairs
+
+        a, b = self.a, self.b
+        s, R, t = float(base.scale), base.R.detach().double().numpy(), base.t.detach().double().numpy()
+        xb = s * b.points[self.ib] @ R.T + t
+        nb = b.normals[self.ib] @ R.T
+        pa, na = a.points[self.ia], a.normals[self.ia]
+        thr = self.units * a.unit
+        sb, ja = _pairs(xb, nb, None, a.points, a.normals, a.tree, a.unit, thr, self.normal_cos, 0.0)
+        sa, jb = _pairs(pa, na, None, xb, nb, cKDTree(xb), a.unit, thr, self.normal_cos, 0.0)
+        self.x = np.concatenate([xb[sb], xb[jb]])  # moving: B's centres at the level's start
+        self.q = np.concatenate([a.points[ja], pa[sa]])
+        self.m = np.concatenate([a.normals[ja], na[sa]])
+        if len(self.x):
+            self.spread = _mad(np.einsum("ij,ij->i", self.m, self.x - self.q) / a.unit)
+        return len(self.x)
+
+    def standardise_against(self, pixel_residual: np.ndarray):
+        """Set the gain that puts the pairs on the pixels' scale: spread of pixels / spread of pairs."""
+        self.gain = _mad(pixel_residual) / self.spread if len(pixel_residual) else 1.0
+
+    def residual(self, theta, pivot: np.ndarray, extent: float) -> np.ndarray:
+        if self.x is None or not len(self.x):
+            return np.zeros(0)
+        th = np.asarray(theta, dtype=np.float64)
+        sd, Rd = math.exp(th[0]), _rotvec_np(th[1:4])
+        moved = sd * (self.x - pivot) @ Rd.T + pivot + extent * th[4:7]
+        return self.weight * self.gain * np.einsum("ij,ij->i", self.m, moved - self.q) / self.a.unit
+
+    def jacobian(self, theta, pivot: np.ndarray, extent: float) -> np.ndarray:
+        """Central differences (the residual is a smooth closed form; 14 evaluations of a few
+        thousand dot products)."""
+        h = 1e-6
+        cols = []
+        for k in range(7):
+            e = np.zeros(7)
+            e[k] = h
+            cols.append((self.residual(theta + e, pivot, extent) - self.residual(theta - e, pivot, extent)) / (2 * h))
+        return np.stack(cols, 1)
+
+
+def _mad(r: np.ndarray) -> float:
+    """Median absolute deviation (floored: a block of exact zeros must not get an infinite gain)."""
+    return max(float(np.median(np.abs(r - np.median(r)))), 1e-6) if len(r) else 1.0
+
+
 def _pose_seeing(D: Sim3, camera: Camera):
     """World-to-camera (R, t) of the camera that sees the model as `camera` sees D(model).
 
@@ -291,7 +365,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
            pivot: torch.Tensor, extent: float, widths=(64, 128, 256), max_iters: int = 12,
            backend: str = "auto", near: float = 0.01, depth_weight: float = 1.0, step_tol: float = 5e-5,
            max_pixels: int | None = 4096, coarse_iters: int = 4, same_surface_tol: float | tuple = 0.0,
-           progress=None) -> RefineResult:
+           geometry: GeometryTerm | None = None, progress=None) -> RefineResult:
     """Refine T0 (B -> A) photometrically at `cameras` (in A's frame), coarse to fine in width.
 
     Levenberg-Marquardt on the masked residual, reweighted (IRLS) so that it minimises L1; the
@@ -307,8 +381,13 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
     close (the finest level decides the result; the slow linear tail of IRLS is spent there).
     same_surface_tol > 0 keeps, per level, only pixels whose two depths agree within that relative
     tolerance: the overlap proper, not pixels where the models show different surfaces (a tuple:
-    one tolerance per level, the last repeated)."""
+    one tolerance per level, the last repeated).
+    geometry (a GeometryTerm with weight > 0) adds its point-to-plane residuals between the models'
+    centres to the objective, re-paired and re-standardised at each level; the losses reported stay
+    photometric."""
     pivot = torch.as_tensor(pivot, dtype=torch.float64)
+    pivot_np = pivot.numpy()
+    geo = geometry if geometry is not None and geometry.weight > 0 else None
     history: list = []
     loss_initial, overlap, iters = None, 0.0, 0
     T_cur = T0.detach()
@@ -326,8 +405,17 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
             level = None
             break
         theta = np.zeros(7)
+        if geo is not None:
+            geo.pair(T_cur)
+
+        def total(out, th):
+            o = level.objective(out)
+            return o if geo is None else o + float(np.abs(geo.residual(th, pivot_np, extent)).sum())
+
         out0 = level.render_all(theta)
-        objective, loss = level.objective(out0), level.loss(out0)
+        if geo is not None:
+            geo.standardise_against(level.residual(out0))
+        objective, loss = total(out0, theta), level.loss(out0)
         loss_initial = level.loss0 if loss_initial is None else loss_initial
         history.append((width, 0, loss))
         lam = 1e-4
@@ -335,6 +423,9 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
         for it in range(1, n_iters + 1):
             iters += 1
             r, J = level.linearize(theta)
+            if geo is not None:
+                r = np.concatenate([r, geo.residual(theta, pivot_np, extent)])
+                J = np.concatenate([J, geo.jacobian(theta, pivot_np, extent)])
             w = 1.0 / np.maximum(np.abs(r), _IRLS_EPS)  # IRLS: weighted least squares -> L1
             H = (J.T * w) @ J
             g = (J.T * w) @ r
@@ -346,7 +437,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                     break
                 cand = theta + step
                 out = level.render_all(cand)
-                objective_c = level.objective(out)
+                objective_c = total(out, cand)
                 if objective_c < objective:
                     gain = objective - objective_c
                     theta0 = theta
@@ -356,7 +447,7 @@ def refine(model_a: GaussianModel, model_b: GaussianModel, T0: Sim3, cameras: li
                     for factor in _EXTRAPOLATE:
                         cand = theta0 + factor * step
                         out = level.render_all(cand)
-                        objective_c = level.objective(out)
+                        objective_c = total(out, cand)
                         if objective_c >= objective:
                             break
                         gain += objective - objective_c
