@@ -107,13 +107,15 @@ def wild_case(source, overlap, seed, perturbation: Perturbation | None = None):
     return p.a, p.b, None, None, p.truth
 
 
-def floor_errors(case: dict) -> dict | None:
-    """Errors of pairs.correspondence_floor on a wild or ablation case (None for other kinds): what an
-    estimator that knew which Gaussians correspond would get, i.e. what the perturbation leaves open."""
-    if case["kind"] not in ("wild", "ablation"):
-        return None
+def case_pair(case: dict):
+    """The Pair of a wild or ablation case (the ablation's perturbation by name)."""
     pert = Perturbation(**ABLATIONS[case["pairing"]]) if case["kind"] == "ablation" else None
-    p = wild_pair(case["source"], case["overlap"], case["seed"], pert)
+    return wild_pair(case["source"], case["overlap"], case["seed"], pert)
+
+
+def floor_errors(p) -> dict:
+    """Errors of pairs.correspondence_floor on a pair: what an estimator that knew which Gaussians
+    correspond would get, i.e. what the perturbation leaves open."""
     return errors(correspondence_floor(p), p.truth, p.b.means, robust_extent(p.a.means))
 
 
@@ -122,7 +124,7 @@ def add_floors(rows) -> int:
     n = 0
     for r in rows:
         if "floor_errors" not in r and r["kind"] in ("wild", "ablation"):
-            r["floor_errors"] = floor_errors(r)
+            r["floor_errors"] = floor_errors(case_pair(r))
             n += 1
     return n
 
@@ -348,11 +350,10 @@ def run_case(case: dict, config) -> dict:
 
     if case["kind"] == "sectors":
         return run_sectors(case, config)
-    if case["kind"] == "wild":
-        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
-    elif case["kind"] == "ablation":
-        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"],
-                                        Perturbation(**ABLATIONS[case["pairing"]]))
+    pair = None
+    if case["kind"] in ("wild", "ablation"):
+        pair = case_pair(case)
+        a, b, ca, cb, truth = pair.a, pair.b, None, None, pair.truth
     elif case["kind"] == "lowtex":
         a, b, ca, cb, truth = lowtex_case(case["overlap"], case["seed"], case["cameras"])
     elif case["kind"] == "demo":
@@ -379,8 +380,8 @@ def run_case(case: dict, config) -> dict:
         ext = robust_extent(a.means)
         out["errors"] = errors(r.transform, truth, b.means, ext)
         out["hypothesis_errors"] = [errors(_sim3_of(h["transform"]), truth, b.means, ext) for h in hyps]
-    if case["kind"] in ("wild", "ablation"):
-        out["floor_errors"] = floor_errors(case)
+    if pair is not None:
+        out["floor_errors"] = floor_errors(pair)
     return out
 
 

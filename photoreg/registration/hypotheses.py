@@ -152,6 +152,28 @@ def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, unit, thr, normal_co
     return ok, j[ok]
 
 
+def subsample(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:
+    """All of range(n), or max_points of it drawn without replacement (sorted)."""
+    return np.arange(n) if n <= max_points else np.sort(rng.choice(n, max_points, replace=False))
+
+
+def symmetric_pairs(a: Cloud, ia: np.ndarray, xb: np.ndarray, nb: np.ndarray, cb: np.ndarray | None, thr: float,
+                    normal_cos: float, colour_scale: float = 0.0, a_tree: cKDTree | None = None):
+    """Nearest-neighbour pairs both ways between A and B's points moved into A's frame (xb, normals nb,
+    colours cb): each moved B point to all of A, and A's points `ia` to the moved B points, within thr
+    and with agreeing normals (see _pairs). Returns (x, q, m): the moved B point of each pair, its A
+    partner and that partner's normal. a_tree: A's search tree (6D with colour_scale > 0; default
+    a.tree), so that a caller pairing many times builds it once."""
+    u = a.unit
+    pa, na, ca = a.points[ia], a.normals[ia], a.colours[ia]
+    a_tree = a.tree if a_tree is None else a_tree
+    bt = cKDTree(np.concatenate([xb / u, cb * colour_scale], 1)) if colour_scale > 0 else cKDTree(xb)
+    sb, ja = _pairs(xb, nb, cb, a.points, a.normals, a_tree, u, thr, normal_cos, colour_scale)
+    sa, jb = _pairs(pa, na, ca, xb, nb, bt, u, thr, normal_cos, colour_scale)
+    return (np.concatenate([xb[sb], xb[jb]]), np.concatenate([a.points[ja], pa[sa]]),
+            np.concatenate([a.normals[ja], na[sa]]))
+
+
 def icp_sim3(a: Cloud, b: Cloud, T: Sim3, *, iterations: int = 15, start_units: float = 8.0,
              end_units: float = 3.0, normal_cos: float = 0.8, max_points: int = 4000,
              plane_weight: float = 0.2, colour_scale: float = 0.0, seed: int = 0) -> Sim3:
@@ -162,24 +184,15 @@ def icp_sim3(a: Cloud, b: Cloud, T: Sim3, *, iterations: int = 15, start_units: 
     whose normals agree to |cos| >= normal_cos. Each step is a Gauss-Newton step on the 7 parameters
     (log-scale, rotation, translation) about the paired points' centroid."""
     rng = np.random.default_rng(seed)
-    ib = np.arange(len(b)) if len(b) <= max_points else np.sort(rng.choice(len(b), max_points, replace=False))
-    ia = np.arange(len(a)) if len(a) <= max_points else np.sort(rng.choice(len(a), max_points, replace=False))
+    ib = subsample(len(b), max_points, rng)
+    ia = subsample(len(a), max_points, rng)
     pb0, nb0, cb0 = b.points[ib], b.normals[ib], b.colours[ib]
-    pa0, na0, ca0 = a.points[ia], a.normals[ia], a.colours[ia]
-    u = a.unit
-    a_tree = cKDTree(np.concatenate([a.points / u, a.colours * colour_scale], 1)) if colour_scale > 0 else a.tree
+    a_tree = cKDTree(np.concatenate([a.points / a.unit, a.colours * colour_scale], 1)) if colour_scale > 0 else a.tree
     s, R, t = float(T.scale), T.R.detach().numpy().copy(), T.t.detach().numpy().copy()
     for it in range(iterations):
         f = it / max(1, iterations - 1)
         thr = a.unit * start_units * (end_units / start_units) ** f
-        xb, nbr = s * pb0 @ R.T + t, nb0 @ R.T
-        bt = cKDTree(np.concatenate([xb / u, cb0 * colour_scale], 1)) if colour_scale > 0 else cKDTree(xb)
-        sb, ja = _pairs(xb, nbr, cb0, a.points, a.normals, a_tree, u, thr, normal_cos, colour_scale)
-        sa, jb = _pairs(pa0, na0, ca0, xb, nbr, bt, u, thr, normal_cos, colour_scale)
-        # moving points x (transformed B), fixed targets q with normals m
-        x = np.concatenate([xb[sb], xb[jb]])
-        q = np.concatenate([a.points[ja], pa0[sa]])
-        m = np.concatenate([a.normals[ja], na0[sa]])
+        x, q, m = symmetric_pairs(a, ia, s * pb0 @ R.T + t, nb0 @ R.T, cb0, thr, normal_cos, colour_scale, a_tree)
         if len(x) < 12:
             break
         c = x.mean(0)

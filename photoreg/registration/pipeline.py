@@ -449,8 +449,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
             ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
                          max_iters=config.refine_iters, backend=config.backend, near=near_a,
                          depth_weight=config.depth_weight, same_surface_tol=config.same_surface_tol,
-                         geometry=GeometryTerm(*clouds, config.geometry_weight, seed=config.seed)
-                         if config.geometry_weight > 0 else None, progress=report)
+                         geometry=GeometryTerm(*clouds, config.geometry_weight, seed=config.seed), progress=report)
         levels = {}
         for width, _, loss in ref.history:
             levels.setdefault(width, []).append(loss)

@@ -61,29 +61,23 @@ class GeometryTerm:
                  max_points: int = 4000, seed: int = 0):
         self.a, self.b, self.weight = cloud_a, cloud_b, float(weight)
         self.units, self.normal_cos = units, normal_cos
+        from .hypotheses import subsample
+
         rng = np.random.default_rng(seed)
-        pick = (lambda n: np.arange(n) if n <= max_points else np.sort(rng.choice(n, max_points, replace=False)))
-        self.ia, self.ib = pick(len(cloud_a)), pick(len(cloud_b))
+        self.ia = subsample(len(cloud_a), max_points, rng)
+        self.ib = subsample(len(cloud_b), max_points, rng)
         self.x = self.q = self.m = None
         self.spread, self.gain = 1.0, 1.0
 
     def pair(self, base: Sim3) -> int:
         """Fix the pairs at `base` (B -> A) and measure their spread; returns how many."""
-        from scipy.spatial import cKDTree
-
-        from .hypotheses import _pairs
+        from .hypotheses import symmetric_pairs
 
         a, b = self.a, self.b
         s, R, t = float(base.scale), base.R.detach().double().numpy(), base.t.detach().double().numpy()
-        xb = s * b.points[self.ib] @ R.T + t
-        nb = b.normals[self.ib] @ R.T
-        pa, na = a.points[self.ia], a.normals[self.ia]
-        thr = self.units * a.unit
-        sb, ja = _pairs(xb, nb, None, a.points, a.normals, a.tree, a.unit, thr, self.normal_cos, 0.0)
-        sa, jb = _pairs(pa, na, None, xb, nb, cKDTree(xb), a.unit, thr, self.normal_cos, 0.0)
-        self.x = np.concatenate([xb[sb], xb[jb]])  # moving: B's centres at the level's start
-        self.q = np.concatenate([a.points[ja], pa[sa]])
-        self.m = np.concatenate([a.normals[ja], na[sa]])
+        # moving: B's centres at the level's start
+        self.x, self.q, self.m = symmetric_pairs(a, self.ia, s * b.points[self.ib] @ R.T + t, b.normals[self.ib] @ R.T,
+                                                 None, self.units * a.unit, self.normal_cos)
         if len(self.x):
             self.spread = _mad(np.einsum("ij,ij->i", self.m, self.x - self.q) / a.unit)
         return len(self.x)
