@@ -151,7 +151,11 @@ def test_a_refinement_that_verifies_worse_than_its_start_is_not_kept(monkeypatch
 
     d = make_demo_pair(0.5, seed=0, n_gaussians=8_000, width=128)
 
+    real_refine = refine_mod.refine
+
     def wandering(model_a, model_b, T, cams, **kw):
+        if kw.get("max_iters") == 0:  # the residual at the start, measured as the refinement measures it
+            return real_refine(model_a, model_b, T, cams, **kw)
         R = rotvec_to_matrix(torch.tensor([0.0, math.radians(8.0), 0.0], dtype=torch.float64))
         moved = Sim3(T.scale, R @ T.R, T.t)
         return refine_mod.RefineResult(moved, 0.1, 0.05, 0.5, [(64, 0, 0.1)], 1)
@@ -164,6 +168,18 @@ def test_a_refinement_that_verifies_worse_than_its_start_is_not_kept(monkeypatch
     assert r.stages["refine"]["verify_refined"] < (1 - pipeline.REFINED_WORSE) * r.evidence["verify_score"]
     np.testing.assert_allclose(r.transform.matrix().numpy(), np.asarray(start), atol=1e-9)
     assert r.evidence["coarse_refined_deg"] > 7.9  # the stability term still sees how far it wanted to go
+    # the kept hypothesis' photometric evidence is over the pixels where both models show the same
+    # surface, as for a refined answer; over every pixel both render (where one model's missing part
+    # shows the other's far side) it is larger
+    from photoreg.registration.refine import photometric_residual
+
+    T = r.transform
+    cams = [c for p in r.pairs[:5] for c in (d["cams_a"][p["a"]], T.apply_to_camera(d["cams_b"][p["b"]]))][:10]
+    from photoreg.registration.views import robust_bounds
+
+    near = 1e-3 * robust_bounds(d["model_a"])[1]
+    _, everywhere = photometric_residual(d["model_a"], d["model_b"], T, cams, width=256, near=near)
+    assert 0 < r.evidence["photometric_residual"] < everywhere
 
 
 def test_a_model_against_itself_agrees_on_every_covisible_pixel_of_the_overlap_views(demo_pair):
