@@ -172,11 +172,10 @@ def test_a_refinement_that_verifies_worse_than_its_start_is_not_kept(monkeypatch
     # surface, as for a refined answer; over every pixel both render (where one model's missing part
     # shows the other's far side) it is larger
     from photoreg.registration.refine import photometric_residual
-
-    T = r.transform
-    cams = [c for p in r.pairs[:5] for c in (d["cams_a"][p["a"]], T.apply_to_camera(d["cams_b"][p["b"]]))][:10]
     from photoreg.registration.views import robust_bounds
 
+    T = r.transform  # the refinement's views for a keypoint hypothesis: the best pairs' cameras
+    cams = [c for p in r.pairs[:5] for c in (d["cams_a"][p["a"]], T.apply_to_camera(d["cams_b"][p["b"]]))][:10]
     near = 1e-3 * robust_bounds(d["model_a"])[1]
     _, everywhere = photometric_residual(d["model_a"], d["model_b"], T, cams, width=256, near=near)
     assert 0 < r.evidence["photometric_residual"] < everywhere

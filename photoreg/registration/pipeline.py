@@ -194,8 +194,9 @@ def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: Re
 
 # The refined transform is kept unless it verifies this much (relative) worse than its start. On the
 # tuning split of wild.py (wild, demo and ablation rows) a refinement that brought the answer nearer the
-# truth fell at most 0.69 % below its start's score (verifier noise at a moved viewpoint set); 5 % before
-# the fifth session, when hold-out rows that refinement moved away verified 1.0-2.6 % worse (wild.md).
+# truth fell at most 0.69 % below its start's score (verifier noise at a moved viewpoint set). 5 % before
+# the fifth session; of the hold-out positives that fell 1.0-2.6 %, refinement had moved 4 of 6 away from
+# the truth, by up to 1.1 deg (wild.md).
 REFINED_WORSE = 0.01
 
 # Evidence -> confidence: each term maps one measurement to [0, 1] (1 = as good as a correct
