@@ -441,6 +441,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     else:
         pivot = robust_bounds(model_a)[0]
     t0 = time.perf_counter()
+    # the refinement's objective at the pivot and views: for refining, and for measuring a kept hypothesis
+    refine_args = dict(pivot=pivot, extent=extent_a, widths=config.refine_widths, backend=config.backend, near=near_a,
+                       depth_weight=config.depth_weight, same_surface_tol=config.same_surface_tol)
     if config.refine:
         _log(config, f"photometric refinement at {len(ref_cams)} viewpoints, widths {list(config.refine_widths)}")
         with progress_bar(len(config.refine_widths) * config.refine_iters, "refining", config.progress) as bar:
@@ -448,10 +451,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                 bar.set_postfix_str(f"{width}px loss {loss:.5f}")
                 bar.update(1)
 
-            ref = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
-                         max_iters=config.refine_iters, backend=config.backend, near=near_a,
-                         depth_weight=config.depth_weight, same_surface_tol=config.same_surface_tol,
-                         geometry=GeometryTerm(*clouds, config.geometry_weight, seed=config.seed), progress=report)
+            ref = refine(model_a, model_b, T, ref_cams, max_iters=config.refine_iters,
+                         geometry=GeometryTerm(*clouds, config.geometry_weight, seed=config.seed), progress=report,
+                         **refine_args)
         levels = {}
         for width, _, loss in ref.history:
             levels.setdefault(width, []).append(loss)
@@ -495,9 +497,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         # the residual the refinement would report at the hypothesis (its levels, no step: the same
         # same-surface pixels), so that the photometric term compares like with like: the plain
         # residual over every pixel both render is several times larger and refused right answers
-        at_start = refine(model_a, model_b, T, ref_cams, pivot=pivot, extent=extent_a, widths=config.refine_widths,
-                          max_iters=0, backend=config.backend, near=near_a, depth_weight=config.depth_weight,
-                          same_surface_tol=config.same_surface_tol)
+        at_start = refine(model_a, model_b, T, ref_cams, max_iters=0, **refine_args)
         overlap, residual = at_start.overlap_fraction, at_start.loss_final
         evidence.update({"overlap_fraction": float(overlap), "photometric_residual": float(residual),
                          "residual_ratio": float(residual / max(contrast, 1e-6))})
