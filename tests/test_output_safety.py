@@ -54,7 +54,10 @@ TRUTH = Sim3(torch.tensor(2.0, dtype=torch.float64), torch.eye(3, dtype=torch.fl
 
 @pytest.fixture
 def stub(monkeypatch):
-    """register() -> a result with TRUTH; state['success'] chooses success or failure."""
+    """register() -> a result with TRUTH; state['success'] chooses success or failure. Patched (and
+    restored) also where modules bound the name at import: a first import of photoreg.multi while
+    the stub is on would keep the fake for every later test of the session."""
+    from photoreg.multi import fleet, graph
     from photoreg.registration import pipeline
 
     state = {"success": True, "seen": []}
@@ -65,7 +68,8 @@ def stub(monkeypatch):
         return pipeline.RegistrationResult(TRUTH, ok, 0.9 if ok else 0.1, "ok" if ok else "stub failure",
                                            {"coarse": {"n_inliers": 50}}, {"total": 0.0})
 
-    monkeypatch.setattr(pipeline, "register", fake)
+    for module in (pipeline, graph, fleet):
+        monkeypatch.setattr(module, "register", fake)
     return state
 
 
