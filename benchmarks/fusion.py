@@ -4,8 +4,8 @@ fine-tune's drift from the truth.
     python benchmarks/fusion.py [--scenes demo,snowmiku_plush,fox,mold_gold_cape] [--finetune N] [--out benchmarks/results/fusion]
 
 Columns: A alone, B alone (placed by the truth), concat (the paper's fusion, the default without
-cameras), visibility (the default with both models' cameras), select (fusion/select.py, asked for by
-name, with both models' cameras), select without cameras (viewpoints chosen as registration chooses them),
+cameras), visibility (the default with cameras for larger pairs and more models), select (fusion/select.py,
+with both models' cameras: the default for a pair of at most 100k Gaussians in all), select without cameras (viewpoints chosen as registration chooses them),
 select + colour harmonisation (fusion/harmonise.py), and the upper bound (one model trained
 on all training images) when benchmarks/paper_table.py has it cached (else n/a; the demo has none:
 its references are renders of the full scene). Per-view PSNR of every column is in the JSON.
@@ -256,8 +256,9 @@ def write(out, rows, skipped):
     out = Path(out)
     lines = ["# Fusion with the true transform (`python benchmarks/fusion.py`)", "",
              f"Mean held-out PSNR (dB), 2 CPU cores (load at the end {os.getloadavg()[0]:.1f}). "
-             "The defaults (`--fuse auto`): visibility with both models' cameras, concat without; select "
-             "(fusion/select.py) is asked for by name. Upper bound: one model trained on all training images "
+             "The defaults (`--fuse auto`, fuse.fusion_mode): select (fusion/select.py) for a pair with both "
+             "models' cameras (visibility above 100k Gaussians in all, or for more models), concat without. "
+             "Upper bound: one model trained on all training images "
              "(paper_table.py; n/a where it is not cached or, for the demo, not defined). Worst gap: the lowest per-view PSNR "
              "difference to the better single model (the issue asks for > -0.5 dB).", "",
              "| case | A | B | concat | visibility | select | select, no cameras | select + colour | upper bound | "

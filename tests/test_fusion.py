@@ -10,7 +10,7 @@ from photoreg.camera import Camera
 from photoreg.geometry.sh import C0
 from photoreg.geometry.sim3 import Sim3
 from photoreg.model import GaussianModel
-from photoreg.fusion.fuse import fuse, fusion_mode, visibility_keep
+from photoreg.fusion.fuse import SELECT_AUTO_GAUSSIANS, fuse, fusion_mode, visibility_keep
 
 
 def _wall(x_lo, x_hi, grey, seed, n=1500):
@@ -140,7 +140,10 @@ def test_surface_renders_use_the_most_visible_gaussians(scene, monkeypatch):
 
 
 def test_auto_mode_and_missing_cameras():
-    assert fusion_mode("auto", ([1], [2])) == "visibility"  # select is asked for by name (fuse.fusion_mode)
+    assert fusion_mode("auto", ([1], [2])) == "select"  # a pair with cameras (fuse.fusion_mode)
+    assert fusion_mode("auto", ([1], [2], [3])) == "visibility"  # select was measured on pairs only
+    assert fusion_mode("auto", ([1], [2]), (SELECT_AUTO_GAUSSIANS // 2, SELECT_AUTO_GAUSSIANS // 2)) == "select"
+    assert fusion_mode("auto", ([1], [2]), (SELECT_AUTO_GAUSSIANS, 1)) == "visibility"  # its cost grows with size
     assert fusion_mode("auto", (None, [2])) == "concat"
     assert fusion_mode("auto", None) == "concat"
     assert fusion_mode("resolve", ([1], [2])) == "resolve"
@@ -227,3 +230,20 @@ def test_colour_affine_is_exact_in_the_render_and_is_recovered(painted):
     np.testing.assert_allclose(fit["gain"], 1 / np.array(g), atol=5e-3)
     np.testing.assert_allclose(fit["offset"], -np.array(b) / np.array(g), atol=5e-3)
     assert fit["l1_after"] < 0.1 * fit["l1_before"]
+
+
+def test_select_adam_is_torch_adam():
+    """Second implementation: select.Adam against torch.optim.Adam on the same gradients."""
+    from photoreg.fusion.select import Adam
+
+    g = torch.Generator().manual_seed(0)
+    w0 = torch.randn(500, generator=g)
+    grads = [torch.randn(500, generator=g) * 10 ** torch.randint(-3, 2, (1,), generator=g).item() for _ in range(30)]
+    w1, w2 = w0.clone().requires_grad_(True), w0.clone().requires_grad_(True)
+    ours, ref = Adam(w1, 0.5), torch.optim.Adam([w2], lr=0.5)
+    for gr in grads:
+        w1.grad, w2.grad = gr.clone(), gr.clone()
+        ours.step()
+        ref.step()
+    assert not torch.equal(w1, w0)
+    torch.testing.assert_close(w1, w2, rtol=1e-6, atol=1e-6)

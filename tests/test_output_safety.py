@@ -276,7 +276,7 @@ def test_empty_or_tiny_model_is_bad_input_for_register(tmp_path, capsys, stub, n
     assert rc == 0, err
 
 
-def test_register_fuses_by_visibility_when_both_cameras_are_given(pair, tmp_path, capsys, stub):
+def test_register_fuses_by_select_when_both_cameras_are_given(pair, tmp_path, capsys, stub):
     from photoreg.camera import Camera
     from photoreg.io import write_cameras_json
     from photoreg.fusion.fuse import fuse
@@ -291,11 +291,11 @@ def test_register_fuses_by_visibility_when_both_cameras_are_given(pair, tmp_path
     assert rc == 0, err
     doc = json.loads((out / "registration.json").read_text())
     fused = load_model(out / "fused.ply")
-    assert doc["fusion"] == {"mode": "visibility", "gaussians": [60, 60], "fused_gaussians": len(fused),
+    assert doc["fusion"] == {"mode": "select", "gaussians": [60, 60], "fused_gaussians": len(fused),
                              "with_cameras": True}
     from photoreg.io import read_cameras
 
-    expect = fuse([load_model(a), load_model(b)], [Sim3.identity(), TRUTH], mode="visibility",
+    expect = fuse([load_model(a), load_model(b)], [Sim3.identity(), TRUTH], mode="select",
                   cameras=[read_cameras(ca), read_cameras(cb)])
     torch.testing.assert_close(fused.means, expect.means, atol=1e-5, rtol=1e-5)
     # --fuse concat keeps every Gaussian; visibility without cameras is refused before any work

@@ -131,12 +131,12 @@ def test_cli_demo_writes_outputs(tmp_path, capsys):
     assert errors["final"]["rotation_deg"] < 1.0 and errors["final"]["scale_rel"] < 0.02
     assert "refine" not in doc["stages"]
     assert errors["psnr_concat"] > errors["psnr_concat_with_true_transform"] - 0.5
-    # visibility fusion drops surfaces a misregistration displaces: the coarse transform costs more
+    # the fusion drops surfaces a misregistration displaces: the coarse transform costs more
     assert errors["psnr_fused"] > errors["psnr_fused_with_true_transform"] - 1.0
     # both models' cameras are known, so the fusion drops what the other model's views contradict:
     # better held-out images than stacking both models (the true transform in both)
     assert errors["psnr_fused_with_true_transform"] > errors["psnr_concat_with_true_transform"] + 0.05
-    assert doc["fusion"]["mode"] == "visibility"
+    assert doc["fusion"]["mode"] == "select"  # a pair with both models' cameras (fuse.fusion_mode)
     assert doc["fusion"]["fused_gaussians"] == len(load_model(out / "fused.ply"))
     for name in ("fused.ply", "model_a.ply", "model_b.ply", "cameras_a.json", "cameras_b.json", "report.html"):
         assert (out / name).exists()

@@ -34,7 +34,7 @@ def cmd_demo(args) -> int:
         if "psnr_fused" in e:
             extra += (f"\n  held-out PSNR of the fused model: {e['psnr_fused']:.2f} dB "
                       f"(with the true transform: {e['psnr_fused_with_true_transform']:.2f} dB; "
-                      f"both models stacked, without visibility fusion: {e['psnr_concat']:.2f} dB)")
+                      f"both models stacked, without the fusion rule: {e['psnr_concat']:.2f} dB)")
     report_pair(args, out["result"], outdir, extra)
     if not out["result"].success:
         raise RegistrationFailed(f"demo registration failed: {out['result'].reason}")

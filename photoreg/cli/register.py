@@ -296,7 +296,7 @@ def _register_pair(args, paths, cam_files, config, outdir) -> int:
             raise InputError(args.points, "register --points needs three or more pairs x,y,z (second model) -> "
                                           "X,Y,Z (first model)")
         points = (src, dst, w)
-    mode = fusion_mode(args.fuse, (cams_a, cams_b))
+    mode = fusion_mode(args.fuse, (cams_a, cams_b), (len(a), len(b)))
     result = register(a, b, cams_a, cams_b, config=config, points=points)
     doc = registration_json([Path(p).name for p in paths], result, force=args.force)
     doc["models"][0]["path"], doc["models"][1]["path"] = (str(Path(p).resolve()) for p in paths)
@@ -356,7 +356,7 @@ def fuse_placed(fuse: str, result, models, cameras, doc: dict):
     if result.n_placed < 2:
         return None
     placed = [k for k, T in enumerate(result.transforms) if T is not None]
-    mode = fusion_mode(fuse, [cameras[k] for k in placed])
+    mode = fusion_mode(fuse, [cameras[k] for k in placed], [len(models[k]) for k in placed])
     fused = result.fuse(models, mode=mode, cameras=cameras)
     doc["fusion"] = fusion_summary(mode, [models[k] for k in placed], fused)
     return fused
@@ -469,11 +469,11 @@ def add_commands(sub) -> None:
                         "(x,y,z,X,Y,Z[,weight] per line, as `photoreg align` reads): one more hypothesis, "
                         "verified like the others (two models only)")
     s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve"], default="auto",
-                   help="visibility (auto with both models' cameras): drop the Gaussians the other model's cameras "
-                        "contradict; concat (auto without cameras): stack both models; select: keep, per region, "
-                        "the Gaussians of the model whose own renders explain it (at both models' cameras when "
-                        "given, else at chosen viewpoints); resolve: per voxel, keep the model with the smaller "
-                        "Gaussians")
+                   help="select (auto for two models with cameras, up to 100k Gaussians in all): keep, per "
+                        "region, the Gaussians of the model whose own renders explain it (at both models' cameras "
+                        "when given, else at chosen viewpoints); visibility (auto with cameras otherwise): drop "
+                        "the Gaussians the other model's cameras contradict; concat (auto without cameras): stack "
+                        "both models; resolve: per voxel, keep the model with the smaller Gaussians")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
     s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
     s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")

@@ -13,15 +13,25 @@ from .visibility import VISIBILITY_MARGIN, visibility_keep
 FUSE_MODES = ("select", "visibility", "concat", "resolve")
 
 
-def fusion_mode(mode: str, cameras) -> str:
-    """"auto" -> "visibility" when every model came with cameras, else "concat". "select"
-    (fusion/select.py) is asked for by name: with cameras it was at least the better single
-    model on every row of benchmarks/results/fusion.md but one held-out view fell 0.65 dB below it,
-    and without cameras it fell 0.1-0.4 dB below concat on the demo rooms; it also costs 1-2 min
-    per pair of 20k-Gaussian models on a CPU."""
+# "auto" uses select up to this many Gaussians in all: its cost grows with them faster than visibility's
+# (2 CPU cores: the demo pair, 2 x 10k, 2.6-3.3 s against 1.2-1.9 s; a 2 x 100k pair 12.6 s against 3.7 s)
+SELECT_AUTO_GAUSSIANS = 100_000
+
+
+def fusion_mode(mode: str, cameras, sizes=None) -> str:
+    """"auto" -> "select" for two models that both came with cameras (at most SELECT_AUTO_GAUSSIANS
+    Gaussians in all, when `sizes`, the models' Gaussian counts, are given), "visibility" for larger
+    pairs or more than two models with cameras, else "concat". With both models' cameras select
+    (fusion/select.py) was at least the better single model's mean held-out PSNR on every row of
+    benchmarks/results/fusion.md, visibility not on two of the six real rows; select was measured on
+    pairs only. Without cameras select fell below concat on the demo rooms, so concat stays the
+    default there."""
     if mode != "auto":
         return mode
-    return "visibility" if cameras is not None and all(c for c in cameras) else "concat"
+    if cameras is None or not all(c for c in cameras):
+        return "concat"
+    small = sizes is None or sum(int(n) for n in sizes) <= SELECT_AUTO_GAUSSIANS
+    return "select" if len(cameras) == 2 and small else "visibility"
 
 
 def fusion_summary(mode: str, models: list[GaussianModel], fused: GaussianModel) -> dict:

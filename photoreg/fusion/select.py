@@ -28,10 +28,33 @@ import torch
 from ..model import GaussianModel
 
 SELECT_VIEWS = 64  # reference views per model
-SELECT_WIDTH = 128  # reference views are rendered at most this wide
-SELECT_EPOCHS = 4  # passes over all reference views
+# reference views are rendered at most this wide, with this many passes over them, with cameras / without:
+# with cameras, on fusion.md's tuning rows (demo, snowmiku), 96 px and 2 passes kept the mean held-out PSNR
+# of 128 px and 4 within 0.11 dB and the worst view within 0.08 dB at a third of the time (64 px lost up
+# to 0.19 dB in a view); without cameras (sparser targets) they lost 0.2-0.6 dB on the demo rows
+SELECT_WIDTH = (96, 128)
+SELECT_EPOCHS = (2, 4)
 SELECT_LR = 0.5  # Adam step on the keep logits
 SELECT_INIT = -2.0  # initial keep logit (weight 0.12): a Gaussian earns its place
+
+
+class Adam:
+    """torch.optim.Adam's update (defaults: betas 0.9 / 0.999, eps 1e-8, no weight decay), the same
+    operations in the same order, for one tensor: constructing torch.optim.Adam first imports
+    torch._dynamo and sympy, 2 s of a registration's run (tests/test_fusion.py compares the two)."""
+
+    def __init__(self, param: torch.Tensor, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.param, self.lr, self.betas, self.eps, self.t = param, lr, betas, eps, 0
+        self.m, self.v = torch.zeros_like(param), torch.zeros_like(param)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        g, (b1, b2) = self.param.grad, self.betas
+        self.t += 1
+        self.m.lerp_(g, 1 - b1)
+        self.v.mul_(b2).addcmul_(g, g, value=1 - b2)
+        denom = (self.v.sqrt() / math.sqrt(1 - b2 ** self.t)).add_(self.eps)
+        self.param.addcdiv_(self.m, denom, value=-self.lr / (1 - b1 ** self.t))
 
 
 def _reference_cameras(models, cameras, n, width, backend):
@@ -107,15 +130,18 @@ def _on_own_surface(model, cams, backend, near) -> torch.Tensor:
 
 
 def select_keep(models: list[GaussianModel], cameras: list | None = None, *, n_views: int = SELECT_VIEWS,
-                width: int = SELECT_WIDTH, epochs: int = SELECT_EPOCHS, lr: float = SELECT_LR,
+                width: int | None = None, epochs: int | None = None, lr: float = SELECT_LR,
                 init: float = SELECT_INIT, backend: str = "auto", seed: int = 0, protect: int | str | None = "auto",
                 info: dict | None = None) -> list[torch.Tensor]:
     """Which Gaussians of each model (all already in one frame; cameras[i] model i's cameras in that
-    frame, or None) to keep. See the module docstring."""
+    frame, or None) to keep. See the module docstring. width, epochs: None for SELECT_WIDTH's and
+    SELECT_EPOCHS' value with or without cameras."""
     from ..rendering.numba_backend import composite
     from ..rendering.projection import project
 
     with_cameras = cameras is not None and all(c for c in cameras)
+    width = SELECT_WIDTH[0 if with_cameras else 1] if width is None else width
+    epochs = SELECT_EPOCHS[0 if with_cameras else 1] if epochs is None else epochs
     stacked = GaussianModel.concatenate([m.detach() for m in models])
     sizes = [len(m) for m in models]
     extent = float((stacked.means.max(0).values - stacked.means.min(0).values).norm()) if len(stacked) else 1.0
@@ -144,7 +170,7 @@ def select_keep(models: list[GaussianModel], cameras: list | None = None, *, n_v
         fixed[start:start + sizes[protect]] = own
         w[start:start + sizes[protect]] = abs(float(init))
     w.requires_grad_(True)
-    opt = torch.optim.Adam([w], lr=lr)
+    adam = Adam(w, lr)
     rng = np.random.default_rng(seed)
     losses = []
     for _ in range(epochs):
@@ -156,12 +182,12 @@ def select_keep(models: list[GaussianModel], cameras: list | None = None, *, n_v
             rgb, _, _ = composite(p.means2d, p.conics, p.colors, op, p.depths, p.radii, cam.width, cam.height, None)
             denom = float(weight.sum()) * 3 + 1e-9
             loss = ((rgb - target).abs() * weight[..., None]).sum() / denom
-            opt.zero_grad()
+            w.grad = None
             loss.backward()
             # a model's views can only take weight away from the other models' Gaussians: a Gaussian
             # earns its place in its own model's views, where that model's render is the evidence
             w.grad[model_of != owner] = w.grad[model_of != owner].clamp_min(0.0)
-            opt.step()
+            adam.step()
             total += float(loss.detach())
         losses.append(total / max(1, len(proj)))
     weight = torch.where(fixed, torch.ones_like(w), torch.sigmoid(w.detach()))

@@ -91,10 +91,12 @@ class MultiRegistrationResult:
 
     def fuse(self, models: list[GaussianModel], mode: str = "auto", cameras: list | None = None) -> GaussianModel:
         """The placed models, in model 0's frame, merged (left-out models are not included). mode "auto"
-        (the CLI's default): visibility fusion when `cameras` gives every model's cameras, else concat."""
+        (the CLI's default): fuse.fusion_mode's choice (with every model's cameras select for a small
+        pair, else visibility fusion; concat without)."""
         keep = [k for k, T in enumerate(self.transforms) if T is not None]
         cams = None if cameras is None else [cameras[k] for k in keep]
-        return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=fusion_mode(mode, cams),
+        mode = fusion_mode(mode, cams, [len(models[k]) for k in keep])
+        return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=mode,
                     cameras=cams)
 
     def to_dict(self, files: list[str] | None = None) -> dict:

@@ -95,11 +95,12 @@ class RegistrationResult:
 
     def fuse(self, model_a: GaussianModel, model_b: GaussianModel, mode: str = "auto",
              cameras: tuple | None = None) -> GaussianModel:
-        """B moved into A's frame and merged with A. mode "auto": "visibility" when both models'
-        cameras are given (cameras=(cams_a, cams_b), each in its model's frame), else "concat"."""
+        """B moved into A's frame and merged with A. mode "auto": "select" when both models' cameras
+        are given (cameras=(cams_a, cams_b), each in its model's frame) and the pair is small enough,
+        "visibility" when it is larger, else "concat" (fuse.fusion_mode)."""
         if self.transform is None:
             raise ValueError("registration produced no transform")
-        mode = fusion_mode(mode, cameras)
+        mode = fusion_mode(mode, cameras, (len(model_a), len(model_b)))
         return fuse([model_a, model_b], [Sim3.identity(), self.transform], mode=mode,
                     cameras=list(cameras) if mode in ("visibility", "select") and cameras else None)
 
