@@ -43,4 +43,4 @@ def test_cli_register_with_llff_cameras(tmp_path, capsys):
     T = Sim3.from_matrix(doc["models"][1]["matrix"])
     err = transform_errors(T, d["truth"], d["model_b"].means, float(d["meta"]["extent"]))
     assert err["rotation_deg"] < 1.0 and err["scale_rel"] < 0.02 and err["translation_frac"] < 0.01
-    assert doc["fusion"]["mode"] == "visibility"  # both models' cameras were used
+    assert doc["fusion"]["mode"] == "select"  # both models' cameras were used (a pair under 100k Gaussians)
