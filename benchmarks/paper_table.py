@@ -17,8 +17,8 @@ models are the "trained" models; the truth is known; held-out cameras are the de
 reference images renders of the full scene, upper bound = A and B fused with the true transform).
 
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
-same files; each method's transform T is fused as photoreg fuses models that come with cameras
-(visibility fusion, fusion/fuse.py) and, as the paper did, by concatenating A and T(B); both
+same files; each method's transform T is fused by visibility fusion (fusion/fuse.py; the default with
+cameras before select became it for small pairs: results/fusion.md) and, as the paper did, by concatenating A and T(B); both
 are evaluated on the held-out images (PSNR; SSIM twice: over the valid region, photoreg's convention, and
 zero-padded as INRIA's 3DGS code computes it, "SSIM INRIA"; LPIPS with --lpips-net/--lpips-lin, else n/a). "+ft": the
 visibility-fused model after photoreg's fine-tune (training/finetune.py, --finetune N iterations)
