@@ -140,13 +140,13 @@ def test_surface_renders_use_the_most_visible_gaussians(scene, monkeypatch):
 
 
 def test_auto_mode_and_missing_cameras():
-    assert fusion_mode("auto", ([1], [2])) == "select"  # a pair with cameras (fuse.fusion_mode)
-    assert fusion_mode("auto", ([1], [2], [3])) == "visibility"  # select was measured on pairs only
+    assert fusion_mode("auto", ([1], [2]), (10, 10)) == "select"  # a pair with cameras (fuse.fusion_mode)
+    assert fusion_mode("auto", ([1], [2], [3]), (10, 10, 10)) == "visibility"  # select was measured on pairs only
     assert fusion_mode("auto", ([1], [2]), (SELECT_AUTO_GAUSSIANS // 2, SELECT_AUTO_GAUSSIANS // 2)) == "select"
     assert fusion_mode("auto", ([1], [2]), (SELECT_AUTO_GAUSSIANS, 1)) == "visibility"  # its cost grows with size
-    assert fusion_mode("auto", (None, [2])) == "concat"
-    assert fusion_mode("auto", None) == "concat"
-    assert fusion_mode("resolve", ([1], [2])) == "resolve"
+    assert fusion_mode("auto", (None, [2]), (10, 10)) == "concat"
+    assert fusion_mode("auto", None, (10, 10)) == "concat"
+    assert fusion_mode("resolve", ([1], [2]), (10, 10)) == "resolve"
     a = _wall(0, 1, 0.5, seed=0, n=20)
     with pytest.raises(ValueError, match="cameras"):
         fuse([a, a], [Sim3.identity(), Sim3.identity()], mode="visibility", cameras=[_cameras([0.5]), []])

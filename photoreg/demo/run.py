@@ -68,16 +68,16 @@ def run_demo(overlap: float = 0.5, seed: int = 0, config=None, n_gaussians: int 
         if coarse is not None:
             errors["coarse"] = transform_errors(Sim3.from_matrix(coarse["matrix"]), d["truth"], d["model_b"].means, extent)
     cameras = (d["cams_a"], d["cams_b"])
-    fused = result.fuse(d["model_a"], d["model_b"], cameras=cameras) if result.transform is not None else None
+    mode = fusion_mode("auto", cameras, (len(d["model_a"]), len(d["model_b"])))
+    fused = result.fuse(d["model_a"], d["model_b"], mode, cameras) if result.transform is not None else None
     if evaluate_psnr and fused is not None:
         pair, truth = [d["model_a"], d["model_b"]], [Sim3.identity(), d["truth"]]
-        mode = fusion_mode("auto", cameras, [len(m) for m in pair])  # as result.fuse chooses it
         truth_fused = fuse(pair, truth, mode=mode, cameras=list(cameras))
         errors["psnr_fused"] = heldout_psnr(fused, d["scene"], d["cams_test"])
         errors["psnr_fused_with_true_transform"] = heldout_psnr(truth_fused, d["scene"], d["cams_test"])
         errors["psnr_concat"] = heldout_psnr(fuse(pair, [Sim3.identity(), result.transform]), d["scene"], d["cams_test"])
         errors["psnr_concat_with_true_transform"] = heldout_psnr(fuse(pair, truth), d["scene"], d["cams_test"])
-    return {"data": d, "result": result, "errors": errors, "fused": fused, "generation_s": t_gen,
+    return {"data": d, "result": result, "errors": errors, "fused": fused, "fusion_mode": mode, "generation_s": t_gen,
             "truth": d["truth"]}
 
 
@@ -95,8 +95,7 @@ def write_demo_outputs(out: dict, outdir: Path, overlap: float, seed: int) -> di
     doc = registration_json(["model_a.ply", "model_b.ply"], result, force=True)  # the demo shows its estimate
     if out["fused"] is not None:
         save_model(out["fused"], outdir / "fused.ply")
-        mode = fusion_mode("auto", (d["cams_a"], d["cams_b"]), (len(d["model_a"]), len(d["model_b"])))
-        doc["fusion"] = fusion_summary(mode, [d["model_a"], d["model_b"]], out["fused"])
+        doc["fusion"] = fusion_summary(out["fusion_mode"], [d["model_a"], d["model_b"]], out["fused"])
     doc["demo"] = {"overlap": overlap, "seed": seed, "truth": out["truth"].to_dict(), "errors": out["errors"],
                    "generation_s": out["generation_s"], "extent": float(d["meta"]["extent"])}
     write_json(outdir / "registration.json", doc)

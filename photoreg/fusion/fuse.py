@@ -18,9 +18,9 @@ FUSE_MODES = ("select", "visibility", "concat", "resolve")
 SELECT_AUTO_GAUSSIANS = 100_000
 
 
-def fusion_mode(mode: str, cameras, sizes=None) -> str:
-    """"auto" -> "select" for two models that both came with cameras (at most SELECT_AUTO_GAUSSIANS
-    Gaussians in all, when `sizes`, the models' Gaussian counts, are given), "visibility" for larger
+def fusion_mode(mode: str, cameras, sizes) -> str:
+    """"auto" -> "select" for two models that both came with cameras and have at most
+    SELECT_AUTO_GAUSSIANS Gaussians in all (`sizes`: the models' Gaussian counts), "visibility" for larger
     pairs or more than two models with cameras, else "concat". With both models' cameras select
     (fusion/select.py) was at least the better single model's mean held-out PSNR on every row of
     benchmarks/results/fusion.md, visibility not on two of the six real rows; select was measured on
@@ -30,7 +30,7 @@ def fusion_mode(mode: str, cameras, sizes=None) -> str:
         return mode
     if cameras is None or not all(c for c in cameras):
         return "concat"
-    small = sizes is None or sum(int(n) for n in sizes) <= SELECT_AUTO_GAUSSIANS
+    small = sum(int(n) for n in sizes) <= SELECT_AUTO_GAUSSIANS
     return "select" if len(cameras) == 2 and small else "visibility"
 
 
