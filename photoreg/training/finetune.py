@@ -2,7 +2,9 @@
 
 The stage after fusion, for when each model's images are at hand (dataset i: images and cameras in
 model i's own frame). The models are fused as `fuse(mode="visibility")` fuses them (each keeps the
-Gaussians its own cameras support), then optimised together against every image: each Gaussian
+Gaussians its own cameras support; not select, `fuse`'s default for a small pair: started from select's
+Gaussians the fine-tuned model was 0.05-0.19 dB lower on held-out views, results/fusion.md), then
+optimised together against every image: each Gaussian
 in its own model's frame, and each model's transform into the first model's frame, every camera
 placed by its model's transform. Where one model's Gaussians appear in another model's images, a
 transform error shows as a misaligned image; so the transforms get the photometric signal of real
