@@ -258,6 +258,34 @@ def test_confidence_is_measured_against_the_pairs_own_chance_level():
     assert confidence_from(at_chance)[0] <= 0.25
 
 
+def test_the_chance_level_leaves_out_the_answers_near_misses():
+    """Chance is what answers unrelated to the best verify at. Hypotheses a few degrees from it lay much
+    of the same surface onto A and verify nearly as well (a room seen from its cameras); counted as
+    chance they refused a right answer. Oracle: the median of the scores of the hypotheses more than
+    NEAR_MISS_DEG from the best, by construction of the rotations."""
+    from photoreg.registration.pipeline import NEAR_MISS_DEG, chance_level, confidence_from
+
+    def about(axis, deg):
+        return rotvec_to_matrix(torch.tensor(axis, dtype=torch.float64) * math.radians(deg))
+
+    best = about([0.3, -0.5, 0.8], 37.0)
+    near = [about(axis, f * NEAR_MISS_DEG) @ best for axis, f in (([0, 0, 1], 0.5), ([1, 0, 0], 0.9), ([0, 1, 1], 0.3),
+                                                                  ([1, -1, 0], 0.7))]
+    far = [about([0, 1, 0], 90.0) @ best, about([1, 1, 0], 170.0) @ best, about([0, 0, 1], 1.5 * NEAR_MISS_DEG) @ best]
+    scores = [0.33, 0.31, 0.30, 0.29, 0.28, 0.05, 0.02, 0.08]
+    rotations = [best, *near, *far]
+    assert chance_level(scores, rotations) == pytest.approx(0.05)  # median of 0.05, 0.02, 0.08
+    assert chance_level(scores) == pytest.approx(np.median(scores[1:]))  # without rotations: every other one
+    assert chance_level(scores[:5], rotations[:5]) == 0.0  # near misses only: no measure of chance
+    assert chance_level(scores[:1], rotations[:1]) == 0.0
+
+    # the same answer and rivals: refused against its near misses, accepted against chance
+    e = {"verify_final": 0.33, "verify_score": 0.33, "verify_margin": 0.25, "overlap_fraction": 0.9,
+         "residual_ratio": 0.4, "coarse_refined_deg": 0.2, "coarse_refined_scale": 0.001, "combined_ratio": 3.7}
+    assert confidence_from({**e, "verify_null": chance_level(scores)})[0] < 0.5
+    assert confidence_from({**e, "verify_null": chance_level(scores, rotations)})[0] > 0.9
+
+
 def test_geometric_agreement_is_one_for_the_truth_and_zero_without_overlap_whatever_the_frames():
     """A model against a similarity-moved copy of itself: under the inverse of that move every centre
     lies on the other's surface (the same points, normals and colours: the fraction is 1 up to float

@@ -205,13 +205,27 @@ REFINED_WORSE = 0.01
 CHANCE_FLOOR = 0.005  # verify scores below this are noise (a model verified against nothing scores 0)
 
 
-def chance_level(scores: list[float]) -> float:
+# Hypotheses whose rotation is within this of the best's are its near misses, not chance: they lay much
+# of the same surface onto A (a room seen from its cameras: 4-10 deg off, they verified at 0.65 of the
+# answer's score and refused it; wild.md, seventh session).
+NEAR_MISS_DEG = 10.0
+
+
+def chance_level(scores: list[float], rotations: list | None = None) -> float:
     """verify_null: the median verify score of the hypotheses after the best (scores best first, as
-    rank_hypotheses orders them; 0 when there is no other). It depends on the models (colour,
-    texture, how much of each view they fill), so the agreement and margin terms are measured
-    against it, not against fixed levels: fixed levels chosen on one object (leica) refused true
-    pairs of another whose scores all sit lower (yashica)."""
-    return float(np.median(scores[1:])) if len(scores) > 1 else 0.0
+    rank_hypotheses orders them; 0 when there is no other) that are not near misses of it: with
+    `rotations` (each hypothesis' 3x3 rotation, the same order), those whose rotation is more than
+    NEAR_MISS_DEG from the best's (0 when none is). It depends on the models (colour, texture, how much
+    of each view they fill), so the agreement and margin terms are measured against it, not against
+    fixed levels: fixed levels chosen on one object (leica) refused true pairs of another whose scores
+    all sit lower (yashica)."""
+    rest = list(scores[1:])
+    if rotations is not None:
+        R0 = torch.as_tensor(np.asarray(rotations[0]), dtype=torch.float64)
+        rest = [s for s, R in zip(rest, rotations[1:])
+                if math.degrees(float(rotation_angle(R0 @ torch.as_tensor(np.asarray(R), dtype=torch.float64).T)))
+                > NEAR_MISS_DEG]
+    return float(np.median(rest)) if rest else 0.0
 
 
 def _chance(e: dict) -> float:
@@ -412,7 +426,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
                         "combined_ratio": float(combined_ratio), "n_hypotheses": len(ranked)}
     evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),
-                     "verify_null": chance_level([v.score for _, v in ranked]),
+                     "verify_null": chance_level([v.score for _, v in ranked], [h.transform.R for h, _ in ranked]),
                      "geometric": float(best_v.geometric), "combined_ratio": float(combined_ratio)})
     T = T_coarse = best.transform
 
