@@ -453,20 +453,24 @@ def calibration(rows):
     return lines
 
 
+SOURCES = ("keypoints", "features3d", "axes", "depth_ratio")  # hypothesis sources (pipeline.register)
+
+
 def generators(rows):
     """Which generator's hypothesis won, and how often each generator had a hypothesis within 2 deg / 2 %."""
-    lines = ["| kind | n | best from keypoints | best from features3d | best from axes | keypoints had a good one | "
-             "features3d had a good one | axes had a good one |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| kind | n | best from keypoints | best from features3d | best from axes | best from the depth ratio | "
+             "keypoints had a good one | features3d had a good one | axes had a good one | "
+             "the depth ratio had a good one |", "|---|---|---|---|---|---|---|---|---|---|"]
     groups = {}
     for r in rows:
         if r["kind"] not in ("negative", "sectors", "ablation"):
             groups.setdefault(r["kind"] + ("" if not r["cameras"] else " (cameras)"), []).append(r)
     for key in sorted(groups):
         g = groups[key]
-        best = {s: sum(1 for r in g if r["evidence"].get("hypothesis") == s) for s in ("keypoints", "features3d", "axes")}
+        best = {s: sum(1 for r in g if r["evidence"].get("hypothesis") == s) for s in SOURCES}
         good = {s: sum(1 for r in g if any(h["source"] == s and _within(e, OK)
                                            for h, e in zip(r["hypotheses"], r.get("hypothesis_errors", []))))
-                for s in ("keypoints", "features3d", "axes")}
+                for s in SOURCES}
         lines.append(f"| {key} | {len(g)} | " + " | ".join(str(best[s]) for s in best) + " | "
                      + " | ".join(str(good[s]) for s in good) + " |")
     return lines

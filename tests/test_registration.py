@@ -163,3 +163,36 @@ def test_register_drops_unusable_gaussians_and_estimates_large_models_on_a_subse
     idx = torch.cdist(sub.means.double(), d["model_b"].means.double()).argmin(1)
     kept[idx] = True
     assert int(kept.sum()) == k and float(vis[kept].min()) >= float(vis[~kept].max())
+
+
+def test_with_cameras_a_depth_ratio_scale_that_disagrees_competes_with_the_answer(monkeypatch):
+    """Both models' cameras given and the keypoint answer 6 % off in scale: the depth ratio at the
+    overlap's views (measured apart from the keypoints) joins the verifier's ranking as a hypothesis,
+    rescaled about the overlap's centre, so the registration is not reported at the wrong scale: on
+    this sharp model the depth-ratio answer verifies better and is kept, within 2 % of the truth
+    (oracle: the demo's true transform; the depth ratio is measured at the wrong answer's views).
+    Refinement off, so that the answer is the ranking's."""
+    import dataclasses
+
+    from photoreg.registration import coarse as coarse_mod
+    from photoreg.registration.pipeline import RegistrationConfig, register
+    from photoreg.registration.scale import scale_about
+
+    d = make_demo_pair(0.5, 0, 8000, width=96)
+    real = coarse_mod.estimate_coarse
+
+    def off_in_scale(*a, **kw):  # as a fit to correspondences errs: about their centroid, which it keeps in place
+        c = real(*a, **kw)
+        centre = torch.as_tensor(c.dst_a[c.inliers], dtype=torch.float64).mean(0)
+        return dataclasses.replace(c, transform=scale_about(centre, 1.06) @ c.transform)
+
+    monkeypatch.setattr(coarse_mod, "estimate_coarse", off_in_scale)
+    cfg = RegistrationConfig(generators=("keypoints",), refine=False)
+    r = register(d["model_a"], d["model_b"], d["cams_a"], d["cams_b"], config=cfg)
+    assert r.stages["scale"]["competed"] and r.stages["scale"]["rank"] == 0
+    e = transform_errors(r.transform, d["truth"], d["model_b"].means, float(d["meta"]["extent"]))
+    assert e["scale_rel"] < 0.02
+    assert abs(r.stages["scale"]["relative_difference"]) > 0.03  # the keypoint answer was the one off
+    # without cameras the views are guessed: the depth ratio does not compete
+    r = register(d["model_a"], d["model_b"], config=cfg)
+    assert "competed" not in r.stages["scale"]

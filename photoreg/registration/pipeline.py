@@ -23,7 +23,7 @@ from ..model import GaussianModel
 from ..progress import progress_bar
 from ..fusion.fuse import fuse, fusion_mode
 from .refine import GeometryTerm, refine
-from .scale import depth_ratio_rescale
+from .scale import depth_ratio_rescale, scale_about
 from .hypotheses import Hypothesis, model_clouds
 from .verify import margins, rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
@@ -199,6 +199,10 @@ def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: Re
 # the fifth session; of the hold-out positives that fell 1.0-2.6 %, refinement had moved 4 of 6 away from
 # the truth, by up to 1.1 deg (wild.md).
 REFINED_WORSE = 0.01
+
+# With both models' cameras, a depth-ratio scale this far (relative) from the best hypothesis' competes
+# with it (register): the success bound on scale of every benchmark here, and same_transform's 2 %.
+SCALE_RIVAL = 0.02
 
 # Evidence -> confidence: each term maps one measurement to [0, 1] (1 = as good as a correct
 # registration shows); chosen on the tuning split of benchmarks/wild.py and the demo (see wild.md).
@@ -410,24 +414,37 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                      {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
-    ranked = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, extent_a=extent_a,
-                             width=config.verify_width, n_views=config.verify_views,
-                             backend=config.backend, near=near_a, seed=config.seed, clouds=clouds)
+    verify_kw = dict(extent_a=extent_a, width=config.verify_width, n_views=config.verify_views,
+                     backend=config.backend, near=near_a, seed=config.seed, clouds=clouds)
+    ranked = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, **verify_kw)
     timings["verify"] = time.perf_counter() - t0
-    stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
-                             "transform": _sim3_summary(h.transform), "verified": v.to_dict()}
-                            for h, v in ranked]
     if not ranked:
         reason = ("no hypothesis: no generator found a consistent transform "
                   f"({evidence['n_inliers']} keypoint inliers): the models may not overlap")
         return RegistrationResult(None, False, 0.0, reason, stages, timings, pairs=pair_list, evidence=evidence)
-    best, best_v = ranked[0]
-    margin, combined_ratio = margins(ranked, model_b.means, extent_a)
-    stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
-                        "combined_ratio": float(combined_ratio), "n_hypotheses": len(ranked)}
-    evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score), "verify_margin": float(margin),
-                     "verify_null": chance_level([v.score for _, v in ranked], [h.transform.R for h, _ in ranked]),
-                     "geometric": float(best_v.geometric), "combined_ratio": float(combined_ratio)})
+
+    def record_ranking(rivals=None):
+        """The verifier's ranking into stages and evidence (again when a hypothesis joins it). rivals: two
+        hypotheses that are different answers although same_transform may call them one (the same
+        rotation, scales apart): when one of them ranks first, the other counts as its runner-up too."""
+        stages["hypotheses"] = [{"source": h.source, "score": float(h.score), "info": h.info,
+                                 "transform": _sim3_summary(h.transform), "verified": v.to_dict()}
+                                for h, v in ranked]
+        best, best_v = ranked[0]
+        margin, combined_ratio = margins(ranked, model_b.means, extent_a)
+        if rivals is not None and any(best is h for h in rivals):
+            other_v = next(v for h, v in ranked if any(h is r for r in rivals) and h is not best)
+            margin = min(margin, best_v.score - other_v.score)
+            combined_ratio = min(combined_ratio, best_v.combined / max(other_v.combined, 1e-12))
+        stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
+                            "combined_ratio": float(combined_ratio), "n_hypotheses": len(ranked)}
+        evidence.update({"hypothesis": best.source, "verify_score": float(best_v.score),
+                         "verify_margin": float(margin),
+                         "verify_null": chance_level([v.score for _, v in ranked], [h.transform.R for h, _ in ranked]),
+                         "geometric": float(best_v.geometric), "combined_ratio": float(combined_ratio)})
+        return best, best_v
+
+    best, best_v = record_ranking()
     T = T_coarse = best.transform
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame
@@ -440,6 +457,13 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     else:  # the verifier's views that show most of the overlap, at the matching width
         ref_cams = [c.resized(config.match_width) for c in best_v.cameras[:config.refine_views]]
 
+    # the overlap's centre in A: the refinement's pivot, and where a rival scale keeps the overlap in place
+    if best.source == "keypoints":
+        pivot = torch.as_tensor(coarse.dst_a[coarse.inliers], dtype=torch.float64).mean(0)
+    elif best_v.points is not None:
+        pivot = torch.as_tensor(best_v.points, dtype=torch.float64)
+    else:
+        pivot = robust_bounds(model_a)[0]
     t0 = time.perf_counter()
     scale_info = depth_ratio_rescale(model_a, model_b, T, ref_cams[::2] or ref_cams, backend=config.backend,
                                      near=near_a, width=min(config.match_width, 128))
@@ -448,13 +472,28 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     if config.scale_stage == "on" and scale_info.transform is not None:
         T = scale_info.transform
     timings["scale"] = time.perf_counter() - t0
+    if (config.scale_stage == "check" and scale_info.transform is not None and cameras_a is not None
+            and cameras_b is not None and abs(stages["scale"]["relative_difference"]) > SCALE_RIVAL):
+        # With both models' own cameras the depth ratio is a scale measured apart from the hypotheses'
+        # geometry. Where it disagrees, the hypothesis rescaled to it about the overlap's centre (a fit to
+        # correspondences errs in scale about their centroid) competes in the verifier's ranking, and each
+        # of the two is the other's runner-up: a model that cannot tell the scales apart gets a small
+        # margin (a keypoint answer 4 % off in scale had been reported at 0.83 while the depth ratio was
+        # within 0.4 % of the truth: wild.md, seventh session). Without cameras the views are guessed and
+        # the ratio is no such measurement (0.7-24 % from right answers on wild.py's tune split).
+        t0 = time.perf_counter()
+        rival = Hypothesis(scale_about(pivot, scale_info.scale / float(T.scale)) @ T, "depth_ratio",
+                           float(scale_info.scale),
+                           {"from": best.source, "relative_difference": stages["scale"]["relative_difference"]})
+        rivals = (best, rival)
+        ranked = sorted(ranked + rank_hypotheses(model_a, model_b, [rival], cams_a, cams_b, **verify_kw),
+                        key=lambda hv: -hv[1].combined)
+        stages["scale"]["competed"] = True
+        stages["scale"]["rank"] = next(k for k, (h, _) in enumerate(ranked) if h is rival)
+        best, best_v = record_ranking(rivals)
+        T = T_coarse = best.transform
+        timings["verify"] += time.perf_counter() - t0
 
-    if best.source == "keypoints":
-        pivot = torch.as_tensor(coarse.dst_a[coarse.inliers], dtype=torch.float64).mean(0)
-    elif best_v.points is not None:
-        pivot = torch.as_tensor(best_v.points, dtype=torch.float64)
-    else:
-        pivot = robust_bounds(model_a)[0]
     t0 = time.perf_counter()
     # the refinement's objective at the pivot and views: for refining, and for measuring a kept hypothesis
     refine_args = dict(pivot=pivot, extent=extent_a, widths=config.refine_widths, backend=config.backend, near=near_a,
