@@ -196,3 +196,23 @@ def test_with_cameras_a_depth_ratio_scale_that_disagrees_competes_with_the_answe
     # without cameras the views are guessed: the depth ratio does not compete
     r = register(d["model_a"], d["model_b"], config=cfg)
     assert "competed" not in r.stages["scale"]
+
+
+def test_a_refusal_between_two_scales_of_one_answer_says_so():
+    """When the margin that refuses a registration is between the answer and its depth-ratio rescaling,
+    the reason names both scales; when the runner-up is another hypothesis, it adds nothing."""
+    from types import SimpleNamespace
+
+    from photoreg.registration.hypotheses import Hypothesis
+    from photoreg.registration.pipeline import scale_tie_note
+
+    def hyp(source, s):
+        return Hypothesis(Sim3(torch.tensor(s, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+                               torch.zeros(3, dtype=torch.float64)), source, 1.0)
+
+    kp, dr, other = hyp("keypoints", 1.697), hyp("depth_ratio", 1.800), hyp("features3d", 1.5)
+    v = [SimpleNamespace(score=x) for x in (0.097, 0.084, 0.04)]
+    note = scale_tie_note([(dr, v[0]), (kp, v[1]), (other, v[2])], (kp, dr))
+    assert "1.8 (the depth ratio)" in note and "1.697 (keypoints)" in note and "0.097 against 0.084" in note
+    assert scale_tie_note([(dr, v[0]), (other, v[1]), (kp, v[2])], (kp, dr)) == ""
+    assert scale_tie_note([(kp, v[0]), (other, v[1])], None) == ""

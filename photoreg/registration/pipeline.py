@@ -307,6 +307,18 @@ def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfi
             "n_mirror_hypotheses": len(found), "ratio": float(ratio)}
 
 
+def scale_tie_note(ranked: list, rivals) -> str:
+    """What to tell the user when the runner-up that keeps the margin small is the same answer at another
+    scale (the depth-ratio rival, register): '' otherwise."""
+    if rivals is None or len(ranked) < 2 or not all(any(h is r for r in rivals) for h, _ in ranked[:2]):
+        return ""
+    (h1, v1), (h2, v2) = ranked[:2]
+    name = {"depth_ratio": "the depth ratio"}
+    return (f"; the scale is not determined: {float(h1.transform.scale):.4g} ({name.get(h1.source, h1.source)}) and "
+            f"{float(h2.transform.scale):.4g} ({name.get(h2.source, h2.source)}) verify alike "
+            f"({v1.score:.3f} against {v2.score:.3f})")
+
+
 def confidence_from(evidence: dict) -> tuple[float, str]:
     """Combine independent evidence into a confidence in [0, 1] and the weakest reason: the geometric
     mean of the terms, at most 0.25 when any term is 0."""
@@ -446,6 +458,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
 
     best, best_v = record_ranking()
     T = T_coarse = best.transform
+    rivals = None  # (the best hypothesis, its depth-ratio rescaling) when the scale stage makes them compete
 
     # the cameras where the two models are compared: the best pairs' cameras, all in A's frame
     ref_cams: list[Camera] = []
@@ -572,6 +585,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         conf, weakest = confidence_from(evidence)
     success = conf >= config.min_confidence
     reason = "ok" if success else f"low confidence {conf:.2f} (weakest evidence: {weakest})"
+    if not success and weakest == "margin":
+        reason += scale_tie_note(ranked, rivals)
     timings["total"] = sum(timings.values())
     return RegistrationResult(T_final, success, conf, reason, stages, timings, overlap_fraction=float(overlap),
                               photometric_residual=float(residual), pairs=pair_list, evidence=evidence)
