@@ -18,13 +18,15 @@ reference images renders of the full scene, upper bound = A and B fused with the
 
 Every method runs in its own subprocess (wall time, CPU time and peak RSS measured there) on the
 same files; each method's transform T is fused by visibility fusion (fusion/fuse.py; the default with
-cameras before select became it for small pairs: results/fusion.md) and, as the paper did, by concatenating A and T(B); both
+cameras before select became it for small pairs: results/fusion.md), by the fusion photoreg writes by default
+("PSNR default": select for these pairs), and, as the paper did, by concatenating A and T(B); all three
 are evaluated on the held-out images (PSNR; SSIM twice: over the valid region, photoreg's convention, and
 zero-padded as INRIA's 3DGS code computes it, "SSIM INRIA"; LPIPS with --lpips-net/--lpips-lin, else n/a). "+ft": the
 visibility-fused model after photoreg's fine-tune (training/finetune.py, --finetune N iterations)
 on A's and B's training images, started from the method's T and refining it; "rot +ft" its rotation
 error after. The upper bound and the true-transform fusion get the same N iterations. "success" = within 2 deg, 2 % of the extent, 2 %
-scale of the truth.
+scale of the truth; "reported" = the method's own verdict (photoreg's confidence >= 0.5), so a reported row that is
+no success is a wrong success.
 
 Writes benchmarks/results/paper_table.json and .md.
 """
@@ -51,7 +53,7 @@ import torch  # noqa: E402
 from photoreg.eval.metrics import psnr, ssim, ssim_inria, transform_errors
 from photoreg.geometry.sim3 import Sim3, umeyama
 from photoreg.io import load_model, read_cameras, save_model, write_cameras_json
-from photoreg.fusion.fuse import fuse
+from photoreg.fusion.fuse import fuse, fusion_mode
 from photoreg.model import GaussianModel
 from photoreg.rendering import render
 from photoreg.training.data import TrainingData
@@ -327,12 +329,18 @@ def image_metrics(model: GaussianModel, cameras, images) -> dict:
 
 
 def fused_metrics(a, b, T: Sim3, cams_a, cams_b, test_cams, test_imgs) -> dict:
-    """Held-out metrics of A and T(B) merged as photoreg writes them when both models' cameras are
-    known (visibility fusion), and stacked (concatenation, the paper's fusion)."""
-    pair, transforms = [a, b], [Sim3.identity(), T]
-    vis = image_metrics(fuse(pair, transforms, mode="visibility", cameras=[cams_a, cams_b]), test_cams, test_imgs)
+    """Held-out metrics of A and T(B) merged by visibility fusion (the table's PSNR column, as in every
+    earlier run), by the fusion photoreg writes by default for this pair (fuse.fusion_mode("auto"):
+    select for a pair of at most 100k Gaussians with cameras; "psnr_default"), and stacked
+    (concatenation, the paper's fusion)."""
+    pair, transforms, cams = [a, b], [Sim3.identity(), T], [cams_a, cams_b]
+    vis = image_metrics(fuse(pair, transforms, mode="visibility", cameras=cams), test_cams, test_imgs)
     cat = image_metrics(fuse(pair, transforms, mode="concat"), test_cams, test_imgs)
-    return {**vis, "psnr_concat": cat["psnr"], "ssim_concat": cat["ssim"]}
+    mode = fusion_mode("auto", cams, [len(a), len(b)])
+    default = vis if mode == "visibility" else image_metrics(fuse(pair, transforms, mode=mode, cameras=cams),
+                                                             test_cams, test_imgs)
+    return {**vis, "psnr_concat": cat["psnr"], "ssim_concat": cat["ssim"], "psnr_default": default["psnr"],
+            "fusion_default": mode}
 
 
 def finetuned_metrics(models, transforms, datasets, iterations, test_cams, test_imgs, truth=None, extent=None) -> dict:
@@ -511,20 +519,25 @@ def _f(x, fmt):
 def markdown(rows, infos, machine) -> str:
     lines = ["SSIM: valid-region mean (photoreg's convention); SSIM INRIA: zero-padded, as INRIA's 3DGS code "
              "(photoreg/eval/metrics.py ssim).", "",
-             "| scene | overlap | method | PSNR | SSIM | SSIM INRIA | LPIPS | PSNR concat | PSNR +ft | SSIM +ft | rot +ft (deg) | success +ft | rot (deg) | trans (% ext) | scale (%) | "
-             "success | wall (s) | CPU (s) | peak RSS (MB) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "PSNR: visibility fusion; PSNR default: the fusion photoreg writes by default (fuse.fusion_mode). "
+             "success: within the limits of the truth; reported: the method's own verdict (a reported success "
+             "that is not a success is a wrong one).", "",
+             "| scene | overlap | method | PSNR | SSIM | SSIM INRIA | LPIPS | PSNR concat | PSNR default | PSNR +ft | SSIM +ft | rot +ft (deg) | success +ft | rot (deg) | trans (% ext) | scale (%) | "
+             "success | reported | wall (s) | CPU (s) | peak RSS (MB) | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['overlap']} | {r['method']} | {_f(r.get('psnr'), '.2f')} | {_f(r.get('ssim'), '.3f')} | "
             f"{_f(r.get('ssim_inria'), '.3f')} | "
             f"{_f(r['lpips'], '.3f') if isinstance(r.get('lpips'), float) else r.get('lpips', 'n/a')} | "
-            f"{_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
+            f"{_f(r.get('psnr_concat'), '.2f')} | {_f(r.get('psnr_default'), '.2f')} | {_f(r.get('psnr_ft'), '.2f')} | "
             f"{_f(r.get('ssim_ft'), '.3f')} | {_f(r.get('rotation_deg_ft'), '.3f')} | "
             f"{'–' if 'success_ft' not in r else 'yes' if r['success_ft'] else 'no'} | {_f(r.get('rotation_deg'), '.3f')} | "
             f"{_f(None if r.get('translation_frac') is None else 100 * r['translation_frac'], '.3f')} | "
             f"{_f(None if r.get('scale_rel') is None else 100 * r['scale_rel'], '.3f')} | "
-            f"{'yes' if r.get('success') else 'no'} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "
+            f"{'yes' if r.get('success') else 'no'} | "
+            f"{'–' if r.get('claimed_success') is None else 'yes' if r['claimed_success'] else 'no'} | "
+            f"{_f(r.get('wall_s'), '.1f')} | {_f(r.get('cpu_s'), '.1f')} | "
             f"{_f(r.get('peak_rss_mb'), '.0f')} | {r['status'][:90]} |")
     return "\n".join(lines)
 
