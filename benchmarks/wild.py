@@ -476,11 +476,6 @@ def generators(rows):
     return lines
 
 
-def _rotation_of(d: dict) -> np.ndarray:
-    """The rotation of a stored Sim3 summary ({"matrix": s R | t, "scale": s})."""
-    return np.asarray(d["matrix"], dtype=np.float64)[:3, :3] / float(d["scale"])
-
-
 def rescore(rows):
     """Confidence and success from each row's stored evidence with the current confidence terms
     (pipeline.confidence_from: the transform does not depend on them, so this equals a rerun, except
@@ -488,15 +483,16 @@ def rescore(rows):
     listed on stderr, to be rerun)."""
     from photoreg.registration.pipeline import RegistrationConfig, chance_level, confidence_from
 
-    thr = RegistrationConfig().min_confidence
+    defaults = RegistrationConfig()
+    thr = defaults.min_confidence
     for r in rows:
         if r.get("evidence") and "verify_final" in r["evidence"]:
             hyps = r.get("hypotheses", [])  # stored as register() ranked them, best first
             if hyps:  # the current chance level, from the stored scores and rotations
                 r["evidence"]["verify_null"] = chance_level([h["verified"] for h in hyps],
-                                                            [_rotation_of(h["transform"]) for h in hyps])
+                                                            [_sim3_of(h["transform"]).R for h in hyps])
             r["confidence"], weakest = confidence_from(r["evidence"])
-            if (thr <= r["confidence"] < RegistrationConfig().chirality_below and "mirror_ratio" not in r["evidence"]
+            if (thr <= r["confidence"] < defaults.chirality_below and "mirror_ratio" not in r["evidence"]
                     and r["kind"] != "sectors"):
                 print(f"[wild] rescored into the chirality band without its check, rerun: {r['id']}", file=sys.stderr)
             r["reported_success"] = r["confidence"] >= thr

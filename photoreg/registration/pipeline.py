@@ -218,17 +218,16 @@ NEAR_MISS_DEG = 10.0
 def chance_level(scores: list[float], rotations: list | None = None) -> float:
     """verify_null: the median verify score of the hypotheses after the best (scores best first, as
     rank_hypotheses orders them; 0 when there is no other) that are not near misses of it: with
-    `rotations` (each hypothesis' 3x3 rotation, the same order), those whose rotation is more than
+    `rotations` (each hypothesis' 3x3 rotation tensor, the same order), those whose rotation is more than
     NEAR_MISS_DEG from the best's (0 when none is). It depends on the models (colour, texture, how much
     of each view they fill), so the agreement and margin terms are measured against it, not against
     fixed levels: fixed levels chosen on one object (leica) refused true pairs of another whose scores
     all sit lower (yashica)."""
     rest = list(scores[1:])
     if rotations is not None:
-        R0 = torch.as_tensor(np.asarray(rotations[0]), dtype=torch.float64)
+        R0 = rotations[0].double()
         rest = [s for s, R in zip(rest, rotations[1:])
-                if math.degrees(float(rotation_angle(R0 @ torch.as_tensor(np.asarray(R), dtype=torch.float64).T)))
-                > NEAR_MISS_DEG]
+                if math.degrees(float(rotation_angle(R0 @ R.double().T))) > NEAR_MISS_DEG]
     return float(np.median(rest)) if rest else 0.0
 
 
