@@ -3,6 +3,7 @@
     python benchmarks/speed.py                       # baseline 7dab60a; demo, 100k, 1m and a real pair
     python benchmarks/speed.py --pairs demo,100k --repeats 3
     python benchmarks/speed.py --baseline-pairs demo,100k,real   # the 1M pair from this tree only
+    python benchmarks/speed.py --baseline HEAD --pairs demo --cold 2 --no-profile --out benchmarks/results/speed_first_run
 
 The baseline commit is extracted (`git archive`) into a work folder and installed into its own
 virtual environment (`python -m venv --system-site-packages` + `pip install --no-deps -e`, so torch
@@ -10,7 +11,8 @@ and the other dependencies are the system's, not downloaded again). Each pair is
 CLI of each install on the same files, alternating baseline / this tree, `--repeats` times each;
 the faster run of each is kept (wall time; CPU time = user + system of the child, peak memory =
 the child's maximum resident set, both from os.wait4). Every install is warmed once first (numba
-compiles into its own tree's cache on a first run; that is a one-off cost, reported separately).
+compiles into its own tree's cache on a first run; that is a one-off cost, measured with `--cold N`:
+N runs per install on the first pair, alternating, each with an empty numba cache).
 
 Pairs (made once, kept in the work folder):
 * demo: photoreg.demo.run.make_demo_pair(0.5, 0) (the `photoreg demo` pair, ~10k Gaussians each, cameras);
@@ -154,15 +156,15 @@ def _env(tree: Path) -> dict:
     return env
 
 
-def run_register(py: str, tree: Path, pair: Path, out: Path, timeout: float) -> dict:
+def run_register(py: str, tree: Path, pair: Path, out: Path, timeout: float, extra_env: dict | None = None) -> dict:
     """One `photoreg register` from process start to exit: wall, CPU, peak RSS, registration.json."""
     cmd = [py, "-c", CLI, "register", str(pair / "model_a.ply"), str(pair / "model_b.ply"), "-o", str(out),
            "--overwrite", "--quiet"]
     if (pair / "cameras_a.json").exists():
         cmd += ["--cameras-a", str(pair / "cameras_a.json"), "--cameras-b", str(pair / "cameras_b.json")]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            cwd=NEUTRAL)
+    proc = subprocess.Popen(cmd, env={**_env(tree), **(extra_env or {})}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, cwd=NEUTRAL)
     deadline = t0 + timeout
     while True:
         pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
@@ -233,6 +235,9 @@ def main():
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--profile-pairs", default="demo,real,100k,1m")
     ap.add_argument("--out", default=str(RESULTS / "speed"))
+    ap.add_argument("--cold", type=int, default=0, metavar="N",
+                    help="also N first runs per install on the first pair, each with an empty numba cache "
+                         "(NUMBA_CACHE_DIR): what a fresh install's first registration costs")
     ap.add_argument("--report-from", default=None, help="only rewrite the .md from this .json")
     args = ap.parse_args()
     if args.report_from:
@@ -258,6 +263,16 @@ def main():
     first = next(iter(pairs.values()))
     for label, (py, tree) in installs.items():
         warm[label] = run_register(py, tree, first, work / f"out-warm-{label}", args.timeout)
+    cold = {"pair": next(iter(pairs)), "runs": {label: [] for label in installs}}
+    for rep in range(args.cold):  # alternating, each in a fresh numba cache
+        for label, (py, tree) in installs.items():
+            cache = work / f"numba-cold-{label}-{rep}"
+            subprocess.run(["rm", "-rf", str(cache)], check=True)
+            print(f"[speed] first run {label} {rep + 1}", file=sys.stderr, flush=True)
+            r = run_register(py, tree, first, work / f"out-cold-{label}", args.timeout, {"NUMBA_CACHE_DIR": str(cache)})
+            r["errors"] = errors(r.pop("matrix", None), first)
+            print(f"[speed]   wall {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
+            cold["runs"][label].append(r)
     results = {}
     for name, pair in pairs.items():
         runs = {"baseline": [], "new": []}
@@ -275,7 +290,7 @@ def main():
                          "sizes": json.loads((pair / "truth.json").read_text())}
         if not args.no_profile and name in args.profile_pairs.split(","):
             results[name]["profile"] = profile(sys.executable, ROOT, pair, args.profile_top)
-        meta = {"baseline": commit, "head": head, "dirty": dirty, "repeats": args.repeats, "warm": warm,
+        meta = {"baseline": commit, "head": head, "dirty": dirty, "repeats": args.repeats, "warm": warm, "cold": cold,
                 "nproc": os.cpu_count(), "load_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # after every pair: a partial run still reports
         Path(args.out + ".json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
@@ -314,6 +329,20 @@ def report(meta, results) -> str:
                 continue
             L.append(f"| {name} | {sz['n_a']:,} / {sz['n_b']:,} | {label} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
                      f"{r['peak_mb']:.0f} | {_fmt_err(r.get('errors'))} | {ratio if label == 'this tree' else ''} |")
+    cold = meta.get("cold") or {}
+    if any(cold.get("runs", {}).values()):
+        L += ["", f"## First run: an empty numba cache (`--cold`, the {cold['pair']} pair)", "",
+              "Each run in a fresh NUMBA_CACHE_DIR, alternating installs: what the first registration after an "
+              "install costs (numba compiles every kernel it uses; later runs load them from the cache).", "",
+              "| install | wall s, each run | views s | refine s | errors |", "|---|---|---|---|---|"]
+        for label, rs in cold["runs"].items():
+            if not rs:
+                continue
+            f = min(rs, key=lambda r: r["wall_s"])
+            t = f.get("timings", {})
+            L.append(f"| {meta['baseline'] if label == 'baseline' else 'this tree'} | "
+                     + ", ".join(f"{r['wall_s']:.1f}" for r in rs)
+                     + f" | {t.get('views', 0):.1f} | {t.get('refine', 0):.1f} | {_fmt_err(f.get('errors'))} |")
     L += ["", "## Stage timings (register()'s own, faster run; seconds)", "",
           "| pair | install | views | retrieval | coarse | scale | refine | register total | process wall |",
           "|---|---|---|---|---|---|---|---|---|"]

@@ -343,14 +343,21 @@ if _numba is not None:
             s00, s01, s02 = cov[g, 0, 0], cov[g, 0, 1], cov[g, 0, 2]
             s10, s11, s12 = cov[g, 1, 0], cov[g, 1, 1], cov[g, 1, 2]
             s20, s21, s22 = cov[g, 2, 0], cov[g, 2, 1], cov[g, 2, 2]
-            _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, Rs[0], ts[0], centers[0], k,
-                         sh, g, g, means2d, conics, colors, depths, radii)
-            z0 = depths[g] * zscale[0]
-            depths[g] = z0
-            for q in range(P):
-                _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, Rs[q + 1], ts[q + 1],
-                             centers[q + 1], k, sh, g, g, d_means2d[q], d_conics[q], d_colors[q], d_depths[q],
-                             d_radii)
+            z0 = depths[g]  # (set at p = 0)
+            # one call site for pose 0 and the tangent poses: each call of the inlined projection is
+            # compiled again (two sites took 13.6 s of a first run's numba compilation)
+            for p in range(P + 1):
+                if p == 0:
+                    o2, oc, ocol, od, orad = means2d, conics, colors, depths, radii
+                else:
+                    o2, oc, ocol, od, orad = d_means2d[p - 1], d_conics[p - 1], d_colors[p - 1], d_depths[p - 1], d_radii
+                _project_one(m0, m1, m2, s00, s01, s02, s10, s11, s12, s20, s21, s22, Rs[p], ts[p], centers[p], k,
+                             sh, g, g, o2, oc, ocol, od, orad)
+                if p == 0:
+                    z0 = depths[g] * zscale[0]
+                    depths[g] = z0
+                    continue
+                q = p - 1
                 for c in range(2):
                     d_means2d[q, g, c] = (d_means2d[q, g, c] - means2d[g, c]) * inv_h
                 for c in range(3):
