@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -267,10 +268,10 @@ def main():
     for rep in range(args.cold):  # alternating, each in a fresh numba cache
         for label, (py, tree) in installs.items():
             cache = work / f"numba-cold-{label}-{rep}"
-            subprocess.run(["rm", "-rf", str(cache)], check=True)
+            shutil.rmtree(cache, ignore_errors=True)
             print(f"[speed] first run {label} {rep + 1}", file=sys.stderr, flush=True)
             r = run_register(py, tree, first, work / f"out-cold-{label}", args.timeout, {"NUMBA_CACHE_DIR": str(cache)})
-            r["errors"] = errors(r.pop("matrix", None), first)
+            r["errors"] = errors(r.get("matrix"), first)
             print(f"[speed]   wall {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
             cold["runs"][label].append(r)
     results = {}

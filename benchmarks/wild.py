@@ -60,6 +60,7 @@ from photoreg.eval.pairs import (correspondence_floor, errors, make_pair, mirror
 from photoreg.geometry.sim3 import Sim3  # noqa: E402
 from photoreg.geometry.transform import transform_model  # noqa: E402
 from photoreg.io import load_model  # noqa: E402
+from photoreg.registration.pipeline import GENERATORS  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"
@@ -453,7 +454,7 @@ def calibration(rows):
     return lines
 
 
-SOURCES = ("keypoints", "features3d", "axes", "depth_ratio")  # hypothesis sources (pipeline.register)
+SOURCES = (*GENERATORS, "depth_ratio")  # hypothesis sources: the generators and register()'s depth-ratio rival
 
 
 def generators(rows):

@@ -444,7 +444,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         best, best_v = ranked[0]
         margin, combined_ratio = margins(ranked, model_b.means, extent_a)
         if rivals is not None and any(best is h for h in rivals):
-            other_v = next(v for h, v in ranked if any(h is r for r in rivals) and h is not best)
+            other = rivals[1] if best is rivals[0] else rivals[0]
+            other_v = next(v for h, v in ranked if h is other)
             margin = min(margin, best_v.score - other_v.score)
             combined_ratio = min(combined_ratio, best_v.combined / max(other_v.combined, 1e-12))
         stages["verify"] = {"best": best.source, "score": best_v.score, "margin": float(margin),
