@@ -2,10 +2,13 @@
 fine-tune's drift from the truth.
 
     python benchmarks/fusion.py [--scenes demo,snowmiku_plush,fox,mold_gold_cape] [--finetune N] [--out benchmarks/results/fusion]
+    python benchmarks/fusion.py --add distill      # one more column on the rows already in fusion.json
 
 Columns: A alone, B alone (placed by the truth), concat (the paper's fusion, the default without
 cameras), visibility (the default with cameras for larger pairs and more models), select (fusion/select.py,
-with both models' cameras: the default for a pair of at most 100k Gaussians in all), select without cameras (viewpoints chosen as registration chooses them),
+with both models' cameras: the default for a pair of at most 100k Gaussians in all), distill (fusion/distill.py:
+select's Gaussians fitted to each model's own renders at its own cameras, `--fuse distill`), select without
+cameras (viewpoints chosen as registration chooses them),
 select + colour harmonisation (fusion/harmonise.py), and the upper bound (one model trained
 on all training images) when benchmarks/paper_table.py has it cached (else n/a; the demo has none:
 its references are renders of the full scene). Per-view PSNR of every column is in the JSON.
@@ -54,8 +57,13 @@ from photoreg.rendering import render  # noqa: E402
 from photoreg.training.data import TrainingData  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-COLUMNS = ["A", "B", "concat", "visibility", "select", "select_no_cameras", "select_harmonised"]
+COLUMNS = ["A", "B", "concat", "visibility", "select", "distill", "select_no_cameras", "select_harmonised"]
+FUSIONS = {"concat": lambda cams: dict(mode="concat"), "visibility": lambda cams: dict(mode="visibility", cameras=cams),
+           "select": lambda cams: dict(mode="select", cameras=cams), "distill": lambda cams: dict(mode="distill", cameras=cams),
+           "select_no_cameras": lambda cams: dict(mode="select")}
 LIMIT_DB = 0.5  # the issue's per-view tolerance against the better single model
+# fusion.md's hand-written notes follow this line; write() keeps them
+NOTES_MARK = "<!-- generated above by benchmarks/fusion.py; the notes below are kept when it rewrites this file -->\n"
 
 
 def cached_model(scene, part, indices, params):
@@ -194,7 +202,12 @@ def main(argv=None):
     ap.add_argument("--scenes", default="demo,snowmiku_plush,fox,mold_gold_cape")
     ap.add_argument("--finetune", type=int, default=150, metavar="N", help="transform steps of the drift check (0: off)")
     ap.add_argument("--out", default=str(HERE / "results" / "fusion"))
+    ap.add_argument("--add", default="", metavar="COLUMNS",
+                    help="compute only these fusion columns (e.g. distill) and add them to the rows already in "
+                         "--out's JSON, which are otherwise left as they are")
     args = ap.parse_args(argv)
+    if args.add:
+        return add_columns(args)
     diag_dir = Path(args.out).parent / "fusion_diag"
     diag_dir.mkdir(parents=True, exist_ok=True)
     rows, skipped = [], []
@@ -211,11 +224,10 @@ def main(argv=None):
         b_placed = T.apply_to_model(c["b"])
         cams = [c["cams_a"], c["cams_b"]]
         fused, seconds, infos = {"A": c["a"], "B": b_placed}, {}, {}
-        for label, kw in (("concat", dict(mode="concat")), ("visibility", dict(mode="visibility", cameras=cams)),
-                          ("select", dict(mode="select", cameras=cams)), ("select_no_cameras", dict(mode="select"))):
+        for label, kw in FUSIONS.items():
             t0 = time.perf_counter()
             infos[label] = {}
-            fused[label] = fuse([c["a"], c["b"]], [I, T], info=infos[label], **kw)
+            fused[label] = fuse([c["a"], c["b"]], [I, T], info=infos[label], **kw(cams))
             seconds[label] = time.perf_counter() - t0
         cams_b = [T.apply_to_camera(x) for x in c["cams_b"]]
         col = fit_colour_affine(b_placed, c["a"], (c["cams_a"] + cams_b)[::4])
@@ -246,6 +258,35 @@ def main(argv=None):
     return 0
 
 
+def add_columns(args) -> int:
+    """--add: the named fusion columns for every row already in the JSON (same cases, same models)."""
+    labels = [x for x in args.add.split(",") if x]
+    unknown = [x for x in labels if x not in FUSIONS]
+    if unknown:
+        raise SystemExit(f"--add: unknown column(s) {', '.join(unknown)} (one of {', '.join(FUSIONS)})")
+    path = Path(args.out).with_suffix(".json")
+    rows = json.loads(path.read_text())
+    by_case = {r["case"]: r for r in rows}
+    for c in cases(args.scenes.split(","), print):
+        r = by_case.get(c["case"])
+        if r is None:
+            print(f"[{c['case']}] not in {path}: run without --add first", flush=True)
+            continue
+        cams = [c["cams_a"], c["cams_b"]]
+        for label in labels:
+            t0 = time.perf_counter()
+            fused = fuse([c["a"], c["b"]], [Sim3.identity(), c["truth"]], **FUSIONS[label](cams))
+            r["seconds"][label] = time.perf_counter() - t0
+            v = per_view(fused, c["test_cams"], c["test_imgs"])
+            r["per_view"][label], r["psnr"][label] = v, float(np.mean(v))
+            r["kept"][label] = len(fused)
+            r["worst_gap_to_better_db"][label] = float(np.min(np.array(v) - np.array(r["per_view"][r["better_single"]])))
+            print(json.dumps({"case": r["case"], label: r["psnr"][label],
+                              "worst gap": r["worst_gap_to_better_db"][label]}), flush=True)
+        write(args.out, rows, [])
+    return 0
+
+
 def _f(x, fmt=".2f"):
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
@@ -261,12 +302,12 @@ def write(out, rows, skipped):
              "Upper bound: one model trained on all training images "
              "(paper_table.py; n/a where it is not cached or, for the demo, not defined). Worst gap: the lowest per-view PSNR "
              "difference to the better single model (the issue asks for > -0.5 dB).", "",
-             "| case | A | B | concat | visibility | select | select, no cameras | select + colour | upper bound | "
-             "worst gap: visibility / select / no cameras |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| case | A | B | concat | visibility | select | distill | select, no cameras | select + colour | upper bound | "
+             "worst gap: visibility / select / distill / no cameras |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p, g = r["psnr"], r["worst_gap_to_better_db"]
         lines.append(f"| {r['case']} | " + " | ".join(_f(p.get(k)) for k in COLUMNS) + f" | {_f(r['upper_bound_psnr'])} | "
-                     f"{_f(g['visibility'])} / {_f(g['select'])} / {_f(g['select_no_cameras'])} |")
+                     f"{_f(g['visibility'])} / {_f(g['select'])} / {_f(g.get('distill'))} / {_f(g['select_no_cameras'])} |")
     lines += ["", "## Diagnosis", ""]
     for r in rows:
         d = r["diagnosis"]
@@ -291,7 +332,9 @@ def write(out, rows, skipped):
                          f"{ft['from_perturbed']['phase1']['chosen_step']} |")
     if skipped:
         lines += ["", "Not run: " + "; ".join(skipped)]
-    atomic_write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
+    md = out.with_suffix(".md")
+    notes = md.read_text().partition(NOTES_MARK)[2] if md.is_file() and NOTES_MARK in md.read_text() else ""
+    atomic_write_text(md, "\n".join(lines) + "\n" + (f"\n{NOTES_MARK}{notes}" if notes else ""))
     atomic_write_text(out.with_suffix(".json"), json.dumps(rows, indent=1, default=str))
 
 

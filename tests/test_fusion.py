@@ -247,3 +247,31 @@ def test_select_adam_is_torch_adam():
         ref.step()
     assert not torch.equal(w1, w0)
     torch.testing.assert_close(w1, w2, rtol=1e-6, atol=1e-6)
+
+
+def test_distill_fits_each_model_at_its_own_cameras_and_keeps_selects_gain(painted):
+    """fuse(mode="distill"): select's Gaussians optimised to reproduce each model's own render at its own
+    cameras. Oracles: that objective, measured by rendering, is lower than select's starting point, and
+    against the wall's true texture at views between the cameras it stays where select is (both well
+    above concatenation, as in the select test above). Without every model's cameras it is refused."""
+    from photoreg.fusion import distill
+    from photoreg.rendering import render
+
+    sc = painted
+    models, cams, I = [sc["a"], sc["b"]], list(sc["cams"]), [Sim3.identity()] * 2
+
+    def objective(fused):
+        with torch.no_grad():
+            return float(np.mean([(render(fused, c, backend="numba").rgb - render(m, c, backend="numba").rgb).abs().mean()
+                                  for m, cs in zip(models, cams) for c in cs]))
+
+    sel = fuse(models, I, mode="select", cameras=cams)
+    info = {}
+    dist = distill.distill_fuse(models, cams, iterations=150, info=info)
+    assert info["iterations"] == 150 and len(info["kept"]) == 2 and info["select"]["with_cameras"]
+    assert objective(dist) < 0.97 * objective(sel), (objective(dist), objective(sel))  # it must fall (0.875 of it here)
+    d, s = _psnr_to_truth(dist, sc), _psnr_to_truth(sel, sc)
+    cat = _psnr_to_truth(fuse(models, I, mode="concat"), sc)
+    assert np.mean(d) > np.mean(s) - 0.5 and np.mean(d) > np.mean(cat) + 3, (d, s, cat)
+    with pytest.raises(ValueError, match="distill fusion needs every model's cameras"):
+        fuse(models, I, mode="distill", cameras=[cams[0], []])

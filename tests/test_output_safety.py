@@ -304,8 +304,9 @@ def test_register_fuses_by_select_when_both_cameras_are_given(pair, tmp_path, ca
     assert rc == 0 and len(load_model(out / "fused.ply")) == 120
     before = _listing(out)
     n_calls = len(stub["seen"])
-    rc, _, err = _run(capsys, "register", a, b, "--cameras-a", ca, "-o", out, "--quiet", "--overwrite",
-                      "--fuse", "visibility")
-    assert rc == 2 and len(stub["seen"]) == n_calls and _listing(out) == before
-    (line,) = _errors(err)
-    assert "--cameras-b" in line
+    for mode in ("visibility", "distill"):
+        rc, _, err = _run(capsys, "register", a, b, "--cameras-a", ca, "-o", out, "--quiet", "--overwrite",
+                          "--fuse", mode)
+        assert rc == 2 and len(stub["seen"]) == n_calls and _listing(out) == before
+        (line,) = _errors(err)
+        assert "--cameras-b" in line and f"--fuse {mode}" in line

@@ -197,9 +197,9 @@ def cmd_register(args) -> int:
             cam_files[k] = given
     if len(paths) > 2 and getattr(args, "points", None):
         raise InputError(None, "--points is for two models")
-    if args.fuse == "visibility" and not all(cam_files):
+    if args.fuse in ("visibility", "distill") and not all(cam_files):
         missing = ", ".join(p for p, f in zip(paths, cam_files) if not f)
-        raise InputError(None, f"--fuse visibility needs every model's cameras (--cameras MODEL=FILE, or "
+        raise InputError(None, f"--fuse {args.fuse} needs every model's cameras (--cameras MODEL=FILE, or "
                                f"--cameras-a/--cameras-b for two); none for {missing}")
     config = registration_config(args)  # option errors (e.g. --coarse dust3r without its checkout) before any work
     engine = fleet_engine(args, len(paths))
@@ -313,7 +313,7 @@ def _register_pair(args, paths, cam_files, config, outdir) -> int:
 
         both = [cams_a, cams_b] if cams_a and cams_b else None  # select fusion uses them when both are given
         fused = fuse([a, b], [Sim3.identity(), result.transform], mode=mode,
-                     cameras=both if mode in ("select", "visibility") else None)
+                     cameras=both if mode in ("select", "visibility", "distill") else None, progress=not args.quiet)
         doc["fusion"] = {**fusion_summary(mode, [a, b], fused), "with_cameras": both is not None}
     write_outputs(outdir, doc, fused)
     if args.report:
@@ -468,12 +468,14 @@ def add_commands(sub) -> None:
                    help="known point pairs, a point of the second model -> the same point in the first "
                         "(x,y,z,X,Y,Z[,weight] per line, as `photoreg align` reads): one more hypothesis, "
                         "verified like the others (two models only)")
-    s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve"], default="auto",
+    s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve", "distill"], default="auto",
                    help="select (auto for two models with cameras, up to 100k Gaussians in all): keep, per "
                         "region, the Gaussians of the model whose own renders explain it (at both models' cameras "
                         "when given, else at chosen viewpoints); visibility (auto with cameras otherwise): drop "
                         "the Gaussians the other model's cameras contradict; concat (auto without cameras): stack "
-                        "both models; resolve: per voxel, keep the model with the smaller Gaussians")
+                        "both models; resolve: per voxel, keep the model with the smaller Gaussians; distill "
+                        "(every model's cameras needed; a short training run, tens of seconds to minutes): "
+                        "select's Gaussians optimised to reproduce each model's own renders at its cameras")
     s.add_argument("--force", action="store_true", help="write fused.ply even if registration failed")
     s.add_argument("--report", action="store_true", help="also write OUTDIR/report.html (renders, plots, timings)")
     s.add_argument("--dinov2-model", help="local directory or hub id of a DINOv2 model (for --retrieval dinov2)")

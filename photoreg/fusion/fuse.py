@@ -1,4 +1,5 @@
-"""fuse(): bring every model into the first model's frame and merge them (concat, visibility, select, resolve)."""
+"""fuse(): bring every model into the first model's frame and merge them (concat, visibility, select, distill,
+resolve)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from ..geometry.transform import transform_model
 from ..model import GaussianModel
 from .visibility import VISIBILITY_MARGIN, visibility_keep
 
-FUSE_MODES = ("select", "visibility", "concat", "resolve")
+FUSE_MODES = ("select", "visibility", "concat", "resolve", "distill")
 
 
 # "auto" uses select up to this many Gaussians in all: its cost grows with them faster than visibility's
@@ -45,7 +46,7 @@ def common_sh_degree(models: list[GaussianModel]) -> int:
 
 def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "concat",
          cameras: list | None = None, voxel: float | None = None, margin: float = VISIBILITY_MARGIN,
-         backend: str = "auto", info: dict | None = None) -> GaussianModel:
+         backend: str = "auto", info: dict | None = None, progress: bool = False) -> GaussianModel:
     """Transform models[i] by transforms[i] (into the first model's frame) and merge.
 
     mode="concat" stacks every Gaussian. mode="visibility" needs cameras[i], the cameras model i was
@@ -55,17 +56,25 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
     (its Gaussians there are smallest: it saw that region closer or from more views).
     mode="select" (fusion/select.py) keeps, per region, the Gaussians of the model whose own
     renders explain it: with cameras[i] given, at each model's cameras; without, at viewpoints chosen
-    for each model, trusting per pixel the model whose render is sharper. `info` (a dict) receives
-    what the selection measured.
+    for each model, trusting per pixel the model whose render is sharper. mode="distill"
+    (fusion/distill.py) needs every model's cameras: select's Gaussians, then optimised to reproduce
+    each model's own renders at its own cameras (a short training run; `progress`: its bar on stderr).
+    `info` (a dict) receives what the selection measured.
     SH is truncated to the lowest degree among the models.
     """
     if mode not in FUSE_MODES:
         raise ValueError(f"unknown fusion mode {mode!r} (choose from {', '.join(FUSE_MODES)})")
     degree = common_sh_degree(models)
     placed = [transform_model(m.detach(), T.detach()).with_sh_degree(degree) for m, T in zip(models, transforms)]
-    if mode == "visibility" and len(placed) > 1:
+    if mode in ("visibility", "distill") and len(placed) > 1:
         if cameras is None or len(cameras) != len(models) or any(not c for c in cameras):
-            raise ValueError("visibility fusion needs every model's cameras")
+            raise ValueError(f"{mode} fusion needs every model's cameras")
+    if mode == "distill" and len(placed) > 1:
+        from .distill import distill_fuse  # a training run; only when asked for
+
+        placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
+        return distill_fuse(placed, placed_cams, backend=backend, info=info, progress=progress)
+    if mode == "visibility" and len(placed) > 1:
         placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         keep = visibility_keep(placed, placed_cams, margin=margin, backend=backend)
         placed = [m.subset(k) for m, k in zip(placed, keep)]

@@ -164,14 +164,15 @@ def _at_boundary(d: torch.Tensor, cfg, frac: float = 0.9) -> bool:
 
 
 def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = None,
-             callback=None) -> FinetuneResult:
+             callback=None, keep: list | None = None) -> FinetuneResult:
     """Fuse `models` (each in its own frame, transforms[i] into models[0]'s frame, transforms[0]
     the identity) and optimise the fused model and the transforms on every dataset's images
     (datasets[i]: model i's images, its cameras in model i's frame): phase 1 the transforms, phase 2
-    the Gaussians (module docstring)."""
+    the Gaussians (module docstring). keep: which Gaussians of each model to start from (boolean
+    masks); None for visibility fusion's."""
     from ..progress import progress_bar
     from ..rendering.numba_backend import composite as _composite  # noqa: F401  (numba compiled once)
-    from ..fusion.fuse import common_sh_degree, visibility_keep
+    from ..fusion.visibility import visibility_keep
 
     cfg = config or FinetuneConfig()
     models, datasets = list(models), list(datasets)
@@ -184,11 +185,14 @@ def finetune(models, transforms, datasets, *, config: FinetuneConfig | None = No
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
     t0, c0 = time.perf_counter(), time.process_time()
-    degree = common_sh_degree(models)
+    degree = min(m.sh_degree for m in models)  # as fuse() truncates SH
     models = [m.detach().with_sh_degree(degree) for m in models]
     # which Gaussians the fused model keeps: visibility fusion with the initial transforms
-    keep = visibility_keep([transform_model(m, T) for m, T in zip(models, initial)],
-                           [[T.apply_to_camera(c) for c in d.cameras] for d, T in zip(datasets, initial)])
+    if keep is None:
+        keep = visibility_keep([transform_model(m, T) for m, T in zip(models, initial)],
+                               [[T.apply_to_camera(c) for c in d.cameras] for d, T in zip(datasets, initial)])
+    elif len(keep) != len(models) or any(len(k) != len(m) for k, m in zip(keep, models)):
+        raise ValueError("keep: one boolean mask per model, one entry per Gaussian")
     moving = list(range(1, len(models))) if cfg.refine_transforms else []
     parts = [m.subset(k) for m, k in zip(models, keep)]
     placed_cams = [[initial[i].apply_to_camera(c) for c in d.cameras] for i, d in enumerate(datasets)]
