@@ -267,7 +267,9 @@ def test_distill_fits_each_model_at_its_own_cameras_and_keeps_selects_gain(paint
 
     sel = fuse(models, I, mode="select", cameras=cams)
     info = {}
-    dist = distill.distill_fuse(models, cams, iterations=150, info=info)
+    # 150 steps at the fine-tune's full rates: the gentler default rates need the default 500 steps to come
+    # back below the start (Adam's first steps move every Gaussian by about its rate), 2 min on this scene
+    dist = distill.distill_fuse(models, cams, iterations=150, lr_scale=1.0, info=info)
     assert info["iterations"] == 150 and len(info["kept"]) == 2 and info["select"]["with_cameras"]
     assert objective(dist) < 0.97 * objective(sel), (objective(dist), objective(sel))  # it must fall (0.875 of it here)
     d, s = _psnr_to_truth(dist, sc), _psnr_to_truth(sel, sc)

@@ -5,16 +5,17 @@ the image (as in select.py). select only keeps or drops Gaussians, and one stati
 right in every view: where model A saw a region close and model B from afar, B's copy is blurred and
 A's copy looks wrong from B's viewpoints, so one of the two models' views loses (results/fusion.md:
 up to 8 dB in a held-out view). Distillation starts from select's Gaussians and runs the fine-tune's
-second phase (training/finetune.py: every Gaussian parameter, transforms fixed, L1 + D-SSIM) with
+second phase (training/finetune.py: every Gaussian parameter, transforms fixed, L1 + D-SSIM; gentler
+learning rates) with
 each model's own renders at its own cameras as the images: the fused model is fitted to what every
 model saw where it saw it, and the conflicts are settled by moving the Gaussians rather than by
 choosing a model. No images are needed; each model's cameras are.
 
 It is a short training run (DISTILL_ITERATIONS steps at each camera's resolution capped at
-DISTILL_WIDTH): 30-90 s on 2 CPU cores for fusion.md's pairs (2 x 10k to 2 x 15k Gaussians, 112-256 px), so it
-is asked for (`--fuse distill`), not the default. There (true transforms) its mean held-out PSNR is above
-select's on every row, by 0.2-2.8 dB; in 1-3 views per row on 5 of 9 rows it is more than 0.5 dB below the
-better single model (select: on 2).
+DISTILL_WIDTH): 30-100 s on 2 CPU cores for fusion.md's pairs (2 x 10k to 2 x 15k Gaussians, 112-256 px), so
+it is asked for (`--fuse distill`), not the default. There (true transforms) its mean held-out PSNR is above
+select's on every row, by 0.1-2.5 dB, and every held-out view is within 0.5 dB of the better single model
+on 8 of 9 rows (select: 7; the miss, fox low, -2.4 dB, where select's start protects the worse model).
 """
 
 from __future__ import annotations
@@ -23,21 +24,23 @@ import torch
 
 from ..model import GaussianModel
 
-# chosen on fusion.md's tuning rows (snowmiku moderate / low; worst held-out view against the better single
-# model, dB): from select's Gaussians 500 steps -0.51 / -0.57, 1000 steps -1.25 / -0.29; from visibility's
-# 500 steps -1.06 / -1.13, 1000 steps -0.75 / -0.76; from every Gaussian 500 steps -1.83 / -0.99 (the worst
-# view varies by up to 0.8 dB between runs that differ in rounding only; the mean by 0.05)
+# chosen on fusion.md's tuning rows (snowmiku moderate / low, 3 seeds; fusion.md, ninth session): 500 steps at
+# the fine-tune's learning rates times DISTILL_LR_SCALE. At the full rates the worst held-out view was 0.6-1.5 dB
+# below the better single model (the optimisation moves that model's Gaussians away from its best views); at
+# 0.3 of them 0.14-0.48 dB (the mean 0.1-0.3 dB lower); 250 steps at the full rates was worse on both
 DISTILL_ITERATIONS = 500
+DISTILL_LR_SCALE = 0.3
 # a cost cap, not a measured choice: every camera of fusion.md's rows is 112-256 px wide, none was resized
 DISTILL_WIDTH = 256
 
 
 def distill_fuse(placed: list[GaussianModel], placed_cams: list[list], *, iterations: int = DISTILL_ITERATIONS,
-                 width: int = DISTILL_WIDTH, seed: int = 0, backend: str = "auto", progress: bool = False,
-                 info: dict | None = None) -> GaussianModel:
+                 lr_scale: float = DISTILL_LR_SCALE, width: int = DISTILL_WIDTH, seed: int = 0, backend: str = "auto",
+                 progress: bool = False, info: dict | None = None) -> GaussianModel:
     """The fused model of `placed` (every model already in the first model's frame; placed_cams[i]
     model i's cameras in that frame): select's keep, then `iterations` steps on the models' own
-    renders. `info` receives select's measurements and the optimisation's losses."""
+    renders at lr_scale times the fine-tune's learning rates. `info` receives select's measurements
+    and the optimisation's losses."""
     from ..rendering import render
     from ..training.data import TrainingData
     from ..training.finetune import FinetuneConfig, finetune
@@ -51,7 +54,10 @@ def distill_fuse(placed: list[GaussianModel], placed_cams: list[list], *, iterat
     with torch.no_grad():
         datasets = [TrainingData(cs, [render(m, c, backend=backend).rgb.float() for c in cs])
                     for m, cs in zip(placed, cams)]
-    cfg = FinetuneConfig(refine_transforms=False, iterations=iterations, seed=seed, progress=progress)
+    base = FinetuneConfig()
+    cfg = FinetuneConfig(refine_transforms=False, iterations=iterations, seed=seed, progress=progress,
+                         **{k: getattr(base, k) * lr_scale for k in ("lr_means", "lr_quats", "lr_scales",
+                                                                    "lr_opacity", "lr_sh")})
     result = finetune(placed, [None] * len(placed), datasets, config=cfg, keep=keep)
     if info is not None:
         info.update({"select": {k: v for k, v in select_info.items() if k not in ("keep", "logits")},
