@@ -277,3 +277,25 @@ def test_distill_fits_each_model_at_its_own_cameras_and_keeps_selects_gain(paint
     assert np.mean(d) > np.mean(s) - 0.5 and np.mean(d) > np.mean(cat) + 3, (d, s, cat)
     with pytest.raises(ValueError, match="distill fusion needs every model's cameras"):
         fuse(models, I, mode="distill", cameras=[cams[0], []])
+
+
+def test_distill_takes_any_number_of_models():
+    """Three models, each wrong somewhere another saw: distill (its defaults) keeps select's Gaussians,
+    one per kept Gaussian, and lowers the objective select leaves (each model's render at its cameras)."""
+    from photoreg.rendering import render
+
+    walls = [_textured_wall(-2.0, 2.0, seed=s, wrong_from=lo, wrong_to=hi)[0]
+             for s, lo, hi in ((4, 0.7, 2.0), (5, -2.0, -0.7), (7, -2.0, -1.2))]
+    cams = [_cameras(np.linspace(-1.8, -0.4, 6)), _cameras(np.linspace(0.4, 1.8, 6)), _cameras(np.linspace(-0.8, 0.8, 4))]
+    I = [Sim3.identity()] * 3
+
+    def objective(fused):
+        with torch.no_grad():
+            return float(np.mean([(render(fused, c, backend="numba").rgb - render(m, c, backend="numba").rgb).abs().mean()
+                                  for m, cs in zip(walls, cams) for c in cs]))
+
+    info, sel_info = {}, {}
+    sel = fuse(walls, I, mode="select", cameras=cams, info=sel_info)
+    dist = fuse(walls, I, mode="distill", cameras=cams, info=info)
+    assert info["kept"] == [int(k.sum()) for k in sel_info["keep"]] and len(dist) == len(sel)
+    assert objective(dist) < objective(sel)
