@@ -5,11 +5,10 @@ the image (as in select.py). select only keeps or drops Gaussians, and one stati
 right in every view: where model A saw a region close and model B from afar, B's copy is blurred and
 A's copy looks wrong from B's viewpoints, so one of the two models' views loses (results/fusion.md:
 up to 8 dB in a held-out view). Distillation starts from select's Gaussians and runs the fine-tune's
-second phase (training/finetune.py: every Gaussian parameter, transforms fixed, L1 + D-SSIM; gentler
-learning rates) with
-each model's own renders at its own cameras as the images: the fused model is fitted to what every
-model saw where it saw it, and the conflicts are settled by moving the Gaussians rather than by
-choosing a model. No images are needed; each model's cameras are.
+second phase (training/finetune.py: every Gaussian parameter, transforms fixed, L1 + D-SSIM, gentler
+learning rates) with each model's own renders at its own cameras as the images: the fused model is
+fitted to what every model saw where it saw it, and the conflicts are settled by moving the Gaussians
+rather than by choosing a model. No images are needed; each model's cameras are.
 
 It is a short training run (DISTILL_ITERATIONS steps at each camera's resolution capped at
 DISTILL_WIDTH): 30-100 s on 2 CPU cores for fusion.md's pairs (2 x 10k to 2 x 15k Gaussians, 112-256 px), so

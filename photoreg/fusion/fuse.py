@@ -66,24 +66,22 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
         raise ValueError(f"unknown fusion mode {mode!r} (choose from {', '.join(FUSE_MODES)})")
     degree = common_sh_degree(models)
     placed = [transform_model(m.detach(), T.detach()).with_sh_degree(degree) for m, T in zip(models, transforms)]
-    if mode in ("visibility", "distill") and len(placed) > 1:
-        if cameras is None or len(cameras) != len(models) or any(not c for c in cameras):
-            raise ValueError(f"{mode} fusion needs every model's cameras")
+    # every model's cameras in the first model's frame, when every model has some
+    placed_cams = None
+    if cameras is not None and len(cameras) == len(models) and all(c for c in cameras):
+        placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
+    if mode in ("visibility", "distill") and len(placed) > 1 and placed_cams is None:
+        raise ValueError(f"{mode} fusion needs every model's cameras")
     if mode == "distill" and len(placed) > 1:
         from .distill import distill_fuse  # a training run; only when asked for
 
-        placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         return distill_fuse(placed, placed_cams, backend=backend, info=info, progress=progress)
     if mode == "visibility" and len(placed) > 1:
-        placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         keep = visibility_keep(placed, placed_cams, margin=margin, backend=backend)
         placed = [m.subset(k) for m, k in zip(placed, keep)]
     if mode == "select" and len(placed) > 1:
         from .select import select_keep  # pulls in the optimiser; only when asked for
 
-        placed_cams = None
-        if cameras is not None and len(cameras) == len(models) and all(c for c in cameras):
-            placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
         keep = select_keep(placed, placed_cams, backend=backend, info=info)
         placed = [m.subset(k) for m, k in zip(placed, keep)]
     if mode == "resolve" and len(placed) > 1:
