@@ -255,6 +255,11 @@ def test_the_command_line_registers_resumes_and_adds(data, tmp_path, capsys):
     assert doc2["fleet"]["registrations_run"] == 0
     _same(load_registration_transforms(out / "registration.json")[1], transforms)
 
+    before = (out / "registration.json").read_bytes()
+    assert main(["add", str(out), files[4], "--fuse", "distill", "--quiet"]) == 2  # the new model has no cameras
+    assert "--fuse distill needs every model's cameras" in capsys.readouterr().err
+    assert (out / "registration.json").read_bytes() == before
+
     assert main(["add", str(out), files[4], "--cameras", cams[4], "--quiet"]) == 0
     doc3 = json.loads((out / "registration.json").read_text())
     assert len(doc3["models"]) == 5 and doc3["fleet"]["registrations_run"] <= 2

@@ -24,6 +24,13 @@ def cmd_add(args) -> int:
         raise InputError(map_dir, "not a map: no registration.json here (write one with photoreg register "
                                   "--engine inprocess|ray -o MAP_DIR)")
     the_map = read_map(map_dir)  # InputError for a map that is not a fleet's
+    if args.fuse in ("visibility", "distill"):  # refused before any work, as photoreg register does
+        missing = [Path(f).name for f, c in zip(the_map["files"], the_map["cameras"]) if c is None]
+        missing += [] if args.cameras else [Path(args.model).name]
+        if missing:
+            raise InputError(None, f"--fuse {args.fuse} needs every model's cameras (the map's members' from "
+                                   f"photoreg register --cameras, the new model's from --cameras); none for "
+                                   f"{', '.join(missing)}")
     outdir = Path(args.output) if args.output else map_dir
     in_place = outdir.resolve() == map_dir.resolve()
     prepare_outdir(outdir, [args.model], overwrite=True if in_place else args.overwrite)
@@ -40,7 +47,7 @@ def cmd_add(args) -> int:
     members = [load_model(f) for f in the_map["files"]] + [model]
     member_cams = [read_cameras(c) if c is not None else None for c in the_map["cameras"]] + [cameras]
     files = [Path(m["file"]).name for m in doc["models"]]
-    fused = fuse_placed(args.fuse, result, members, member_cams, doc)
+    fused = fuse_placed(args.fuse, result, members, member_cams, doc, progress=not args.quiet)
     if notes:
         doc["notes"] = notes
     write_outputs(outdir, doc, fused)
@@ -70,8 +77,9 @@ def add_commands(sub) -> None:
     s.add_argument("--ray-address", metavar="HOST:PORT", help="an existing Ray cluster")
     s.add_argument("--workers", type=int, help="local Ray: worker processes")
     s.add_argument("--neighbours", type=int, help="members registered against at a time (default: the map's)")
-    s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve"], default="auto",
-                   help="fusion of all members (as photoreg register)")
+    s.add_argument("--fuse", choices=["auto", "select", "visibility", "concat", "resolve", "distill"], default="auto",
+                   help="fusion of all members (as photoreg register; visibility and distill need every "
+                        "member's cameras)")
     s.add_argument("--seed", type=int, default=0, help="random seed")
     s.add_argument("--backend", default="auto", choices=["auto", "numba", "torch", "gsplat"], help="renderer")
     s.add_argument("--overwrite", action="store_true", help="replace outputs in -o OUTDIR")

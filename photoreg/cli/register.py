@@ -268,7 +268,7 @@ def _register_fleet(args, paths, cam_files, config, mc, engine) -> int:
     doc = result.to_dict(files)
     if notes:
         doc["notes"] = notes
-    fused = fuse_placed(args.fuse, result, models, cameras, doc)
+    fused = fuse_placed(args.fuse, result, models, cameras, doc, progress=not args.quiet)
     write_outputs(outdir, doc, fused)
     fl = doc["fleet"]
     extra = (f"  fleet: engine {fl.get('engine', engine)} ({fl.get('workers', 1)} workers), {fl['pairs_attempted']} pairs attempted "
@@ -342,14 +342,14 @@ def _register_models(args, paths, cam_files, config, mc, outdir) -> int:
         entry["cameras"] = cf
     if notes:
         doc["notes"] = notes
-    fused = fuse_placed(args.fuse, result, models, cameras, doc)
+    fused = fuse_placed(args.fuse, result, models, cameras, doc, progress=not args.quiet)
     write_outputs(outdir, doc, fused)
     report_many(args, result, files, outdir, fused is not None)
     raise_for_many(result, files)
     return 0
 
 
-def fuse_placed(fuse: str, result, models, cameras, doc: dict):
+def fuse_placed(fuse: str, result, models, cameras, doc: dict, progress: bool = False):
     """The fused model of the placed models (None when fewer than two are placed); doc gets its "fusion"."""
     from ..fusion.fuse import fusion_mode, fusion_summary
 
@@ -357,7 +357,7 @@ def fuse_placed(fuse: str, result, models, cameras, doc: dict):
         return None
     placed = [k for k, T in enumerate(result.transforms) if T is not None]
     mode = fusion_mode(fuse, [cameras[k] for k in placed], [len(models[k]) for k in placed])
-    fused = result.fuse(models, mode=mode, cameras=cameras)
+    fused = result.fuse(models, mode=mode, cameras=cameras, progress=progress)
     doc["fusion"] = fusion_summary(mode, [models[k] for k in placed], fused)
     return fused
 

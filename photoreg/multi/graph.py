@@ -89,15 +89,16 @@ class MultiRegistrationResult:
     def success(self) -> bool:
         return not self.left_out
 
-    def fuse(self, models: list[GaussianModel], mode: str = "auto", cameras: list | None = None) -> GaussianModel:
+    def fuse(self, models: list[GaussianModel], mode: str = "auto", cameras: list | None = None,
+             progress: bool = False) -> GaussianModel:
         """The placed models, in model 0's frame, merged (left-out models are not included). mode "auto"
         (the CLI's default): fuse.fusion_mode's choice (with every model's cameras select for a small
-        pair, else visibility fusion; concat without)."""
+        pair, else visibility fusion; concat without). `progress`: distill's bar on stderr."""
         keep = [k for k, T in enumerate(self.transforms) if T is not None]
         cams = None if cameras is None else [cameras[k] for k in keep]
         mode = fusion_mode(mode, cams, [len(models[k]) for k in keep])
         return fuse([models[k] for k in keep], [self.transforms[k] for k in keep], mode=mode,
-                    cameras=cams)
+                    cameras=cams, progress=progress)
 
     def to_dict(self, files: list[str] | None = None) -> dict:
         files = files or [f"model_{k}" for k in range(len(self.transforms))]
