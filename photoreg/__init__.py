@@ -15,18 +15,17 @@ import os as _os
 # slower right after a numba kernel). Passive waiting removes that. Must precede torch's import.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from .camera import Camera
 from .errors import InputError, ModelsLeftOut, PhotoregError, RegistrationFailed
-from .geometry.sim3 import Sim3, umeyama
-from .geometry.transform import transform_model
-from .model import GaussianModel
-from .rendering import RenderOutput, render
-from .io import load_model, read_cameras, save_model, write_cameras_json
-from .registration.pipeline import RegistrationConfig, RegistrationResult, register
 
-# imported on first use (PEP 562): the multi-model registration pulls in scipy.spatial (pose graph)
-# and the fine-tune the trainer, which `photoreg register` of two models never needs
-_LAZY = {"MultiConfig": "multi.graph", "MultiRegistrationResult": "multi.graph", "register_many": "multi.graph",
+# imported on first use (PEP 562): torch alone takes 1.4 s to import, which `photoreg --help` never needs;
+# the multi-model registration pulls in scipy.spatial (pose graph) and the fine-tune the trainer, which
+# `photoreg register` of two models never needs
+_LAZY = {"Camera": "camera", "Sim3": "geometry.sim3", "umeyama": "geometry.sim3",
+         "transform_model": "geometry.transform", "GaussianModel": "model", "RenderOutput": "rendering",
+         "render": "rendering", "load_model": "io", "read_cameras": "io", "save_model": "io",
+         "write_cameras_json": "io", "RegistrationConfig": "registration.pipeline",
+         "RegistrationResult": "registration.pipeline", "register": "registration.pipeline",
+         "MultiConfig": "multi.graph", "MultiRegistrationResult": "multi.graph", "register_many": "multi.graph",
          "FinetuneConfig": "training.finetune", "FinetuneResult": "training.finetune", "finetune": "training.finetune",
          "fuse": "fusion.fuse", "register_fleet": "multi.fleet", "add_to_map": "multi.fleet",
          "FleetConfig": "multi.fleet"}

@@ -180,3 +180,25 @@ def test_python_dash_m():
     assert r.returncode == 0 and "exit status:" in r.stdout and "register" in r.stdout
     r = subprocess.run([sys.executable, "-m", "photoreg", "--version"], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("photoreg ")
+
+
+def _listed(parser):
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return [(a.dest, a.help) for a in sub._choices_actions]
+
+
+def test_top_level_help_needs_no_command_module():
+    """`photoreg --help` lists the commands without building their options (so torch is not imported:
+    1-3 s), with the same names and help in the same order as the full parser (the oracle); a command
+    given builds its own options in full."""
+    code = ("import sys\nfrom photoreg.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr
+    assert "register" in r.stdout and "exit status:" in r.stdout
+    assert _listed(cli.build_parser("")) == _listed(cli.build_parser())
+    _, full = _commands()
+    for name in full:
+        one = cli.build_parser(name)
+        sub = next(a for a in one._actions if isinstance(a, argparse._SubParsersAction))
+        assert sub.choices[name].format_help() == full[name].format_help(), name

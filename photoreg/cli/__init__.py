@@ -59,17 +59,43 @@ EXAMPLES: dict[str, str] = {
 
 
 
-COMMAND_MODULES = ("model", "convert", "train", "align", "view", "register", "add", "finetune", "demo")
+# Every command: its module (each with add_commands(subparsers)) and its one-line help, here so that
+# `photoreg --help` lists the commands without importing them (their options import torch: 2-3 s).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("model", "summarise a model file"),
+    "transform": ("model", "apply a similarity transform x' = S R x + T to a model"),
+    "render": ("model", "render a model from one of its cameras"),
+    "convert": ("convert", "convert a model between .ply, .compressed.ply, .splat and .spz (and from .sog)"),
+    "train": ("train", "train a 3DGS model from posed images (CPU, reduced resolution)"),
+    "align": ("align", "place a model by known point pairs (ground control points) or scale it by a known distance"),
+    "view": ("view", "write a self-contained HTML viewer of models, their fusion and their cameras"),
+    "register": ("register", "register model B (and more) into model A's frame and fuse them"),
+    "add": ("add", "register one more model against an existing map (a photoreg register --engine output) and "
+                   "update its pose graph, fused.ply and registration.json"),
+    "finetune": ("finetune", "fine-tune registered models and their transforms on the images they were built "
+                             "from, and write the fused model"),
+    "demo": ("demo", "built-in demonstration on a procedural room with a known transform"),
+}
+COMMAND_HELP = {name: h for name, (_, h) in COMMANDS.items()}
+COMMAND_MODULES = tuple(dict.fromkeys(m for m, _ in COMMANDS.values()))
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or (`command` given) with only that command's module's options built and
+    the others listed by name and help ("" : none built, for `photoreg --help`)."""
     import importlib
 
     p = Parser(prog="photoreg", description="Register and fuse 3D Gaussian Splatting models.")
     p.add_argument("--version", action="version", version=f"photoreg {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(f".{name}", __name__).add_commands(sub)
+    wanted = COMMAND_MODULES if command is None else (COMMANDS[command][0],) if command in COMMANDS else ()
+    for module in COMMAND_MODULES:
+        if module in wanted:
+            importlib.import_module(f".{module}", __name__).add_commands(sub)
+        else:
+            for name, (m, h) in COMMANDS.items():
+                if m == module:
+                    sub.add_parser(name, help=h)
     p.epilog = "run 'photoreg COMMAND --help' for a command's options and examples\n\n" + EXIT_STATUS
     for name, sp in sub.choices.items():
         ex = EXAMPLES.get(name)
@@ -84,8 +110,8 @@ def _version() -> str:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else "")
     args = parser.parse_args(join_negative_values(argv))
     if not getattr(args, "command", None):
         parser.print_help()

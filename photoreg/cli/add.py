@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from . import COMMAND_HELP
 from ..errors import InputError
 
 
@@ -66,8 +67,7 @@ def add_commands(sub) -> None:
     from .options import add_config_options
     from .register import REGISTRATION_HELP, _REG_CHOICES, _REG_SKIP
 
-    s = sub.add_parser("add", help="register one more model against an existing map (a photoreg register "
-                                   "--engine output) and update its pose graph, fused.ply and registration.json")
+    s = sub.add_parser("add", help=COMMAND_HELP["add"])
     s.add_argument("map_dir", help="the map: OUTDIR of photoreg register --engine inprocess|ray")
     s.add_argument("model", help="the new model file")
     s.add_argument("--cameras", help="the new model's cameras (cameras.json, transforms.json, COLMAP, LLFF)")

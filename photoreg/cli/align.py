@@ -19,6 +19,7 @@ import math
 import sys
 from pathlib import Path
 
+from . import COMMAND_HELP
 from ..errors import InputError
 
 
@@ -79,8 +80,7 @@ def cmd_align(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("align", help="place a model by known point pairs (ground control points) or scale it by a "
-                                     "known distance",
+    s = sub.add_parser("align", help=COMMAND_HELP["align"],
                        description=__doc__.split("\n\n", 1)[1] if __doc__ else None)
     s.add_argument("model", help="model file to place (.ply, .compressed.ply, .splat, .spz)")
     s.add_argument("--points", required=True, metavar="FILE.csv",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 
+from . import COMMAND_HELP
 from ..errors import InputError
 
 # What each output format cannot keep, to tell the user.
@@ -59,7 +60,7 @@ def cmd_convert(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("convert", help="convert a model between .ply, .compressed.ply, .splat and .spz (and from .sog)")
+    s = sub.add_parser("convert", help=COMMAND_HELP["convert"])
     s.add_argument("input", help="model file (.ply, .compressed.ply, .splat, .spz, .sog or a SOG meta.json)")
     s.add_argument("output", help="output model file (.ply, .compressed.ply, .splat, .spz)")
     s.add_argument("--spz-version", type=int, choices=(3, 4), default=4,

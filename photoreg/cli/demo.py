@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from . import COMMAND_HELP
 from ..errors import InputError, RegistrationFailed
 from .register import add_registration_options, multi_config, raise_for_many, registration_config, report_many, report_pair
 
@@ -96,7 +97,7 @@ def _demo_errors_for_report(e: dict) -> dict:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("demo", help="built-in demonstration on a procedural room with a known transform")
+    s = sub.add_parser("demo", help=COMMAND_HELP["demo"])
     s.add_argument("--overlap", type=float, default=0.5, help="fraction of the room both models see, in [0.05, 0.9]")
     s.add_argument("--gaussians", type=int, default=40_000, help="Gaussians in the generated scene")
     s.add_argument("--models", type=int, help="number of partial models (default: the two-model demo)")

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from . import COMMAND_HELP
 from ..errors import InputError
 from .register import _load_models
 
@@ -86,8 +87,7 @@ def cmd_finetune(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("finetune", help="fine-tune registered models and their transforms on the images they were "
-                                        "built from, and write the fused model")
+    s = sub.add_parser("finetune", help=COMMAND_HELP["finetune"])
     s.add_argument("models", nargs="+", help="the input models of photoreg register, in the same order")
     s.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="images + cameras of one model, in that model's frame (a folder as for photoreg train); "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from . import COMMAND_HELP
 from ..errors import InputError
 from .options import emit, is_finite, parse_floats, warn
 
@@ -110,13 +111,13 @@ def cmd_render(args) -> int:
 def add_commands(sub) -> None:
     from ..rendering import BACKENDS
 
-    s = sub.add_parser("info", help="summarise a model file")
+    s = sub.add_parser("info", help=COMMAND_HELP["info"])
     s.add_argument("model", help="model file (.ply, .compressed.ply, .splat, .spz, .sog)")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_info)
 
-    s = sub.add_parser("transform", help="apply a similarity transform x' = S R x + T to a model")
+    s = sub.add_parser("transform", help=COMMAND_HELP["transform"])
     s.add_argument("input", help="model file to read")
     s.add_argument("output", help="model file to write (format from its extension)")
     s.add_argument("--scale", type=float, help="uniform scale S (default: 1)")
@@ -129,7 +130,7 @@ def add_commands(sub) -> None:
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_transform)
 
-    s = sub.add_parser("render", help="render a model from one of its cameras")
+    s = sub.add_parser("render", help=COMMAND_HELP["render"])
     s.add_argument("model", help="model file")
     s.add_argument("--cameras", required=True, help="cameras.json, transforms.json, a COLMAP sparse model or "
                                                     "LLFF poses_bounds.npy")

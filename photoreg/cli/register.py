@@ -9,6 +9,7 @@ import json
 import sys
 from pathlib import Path
 
+from . import COMMAND_HELP
 from ..errors import InputError, ModelsLeftOut, RegistrationFailed
 from .options import warn
 
@@ -459,7 +460,7 @@ def add_registration_options(s, multi: bool = True):
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("register", help="register model B (and more) into model A's frame and fuse them")
+    s = sub.add_parser("register", help=COMMAND_HELP["register"])
     s.add_argument("models", nargs="+", help="model files; the first defines the output frame")
     s.add_argument("--cameras-a", help="cameras of the first model (cameras.json, transforms.json, COLMAP, "
                                        "LLFF poses_bounds.npy)")

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 
+from . import COMMAND_HELP
 from ..errors import InputError
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("train", help="train a 3DGS model from posed images (CPU, reduced resolution)")
+    s = sub.add_parser("train", help=COMMAND_HELP["train"])
     s.add_argument("data", nargs="?", help="folder with images and cameras.json / transforms.json / a COLMAP model / "
                                            "LLFF poses_bounds.npy (+ optional SfM points)")
     s.add_argument("-o", "--output", required=True, help="model file to write (.ply, .splat, .spz)")

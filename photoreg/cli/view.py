@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from . import COMMAND_HELP
 from ..errors import InputError
 
 
@@ -59,7 +60,7 @@ def cmd_view(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("view", help="write a self-contained HTML viewer of models, their fusion and their cameras")
+    s = sub.add_parser("view", help=COMMAND_HELP["view"])
     s.add_argument("models", nargs="+", help="model files; with --registration, in registration.json's order")
     s.add_argument("--registration", help="registration.json of photoreg register: each model is shown moved into the "
                                           "first model's frame (and OUTDIR/fused.ply as its own layer when present)")
