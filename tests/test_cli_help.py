@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -151,8 +150,15 @@ def _tiny_models(tmp_path):
     return paths
 
 
-def test_dust3r_options_checked_before_any_work(tmp_path, capsys):
+def test_dust3r_options_checked_before_any_work(tmp_path, capsys, monkeypatch):
+    from photoreg.cli import register as rc
+
     a, b = _tiny_models(tmp_path)
+
+    def no_work(paths):  # the oracle for "before any work": no model is read
+        raise AssertionError(f"models read before the options were checked: {paths}")
+
+    monkeypatch.setattr(rc, "_load_models", no_work)
     out = tmp_path / "out"
     cases = [
         ([], "--dust3r-repo"),
@@ -165,11 +171,9 @@ def test_dust3r_options_checked_before_any_work(tmp_path, capsys):
     cases += [(["--dust3r-repo", str(fake)], "--dust3r-checkpoint"),
               (["--dust3r-repo", str(fake), "--dust3r-checkpoint", str(tmp_path / "x.pth")], "file not found")]
     for extra, needle in cases:
-        t0 = time.perf_counter()
         code = cli.main(["register", a, b, "-o", str(out), "--quiet", "--coarse", "dust3r", *extra])
         err = capsys.readouterr().err
         assert code == 2 and needle in err and err.count("\n") == 1, (extra, err)
-        assert time.perf_counter() - t0 < 5
         assert not out.exists()
     code = cli.main(["register", a, b, "-o", str(out), "--quiet", "--dust3r-repo", str(fake)])
     assert code == 2 and "needs --coarse dust3r" in capsys.readouterr().err

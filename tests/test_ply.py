@@ -323,17 +323,13 @@ def test_load_save_dispatch(tmp_path):
         save_model(m, tmp_path / "a.obj")
 
 
-def test_large_model_is_fast(tmp_path):
-    import time
-
+def test_large_model_round_trips_exactly(tmp_path):
+    """200k Gaussians with degree-3 SH through the vectorised writer and reader, every tensor bit-exact
+    (a timing belongs in a benchmark, not here)."""
     rng = np.random.default_rng(0)
     m = _random_model(rng, 200_000, 3)
-    t0 = time.perf_counter()
     write_ply(m, tmp_path / "big.ply")
-    back = read_ply(tmp_path / "big.ply")
-    elapsed = time.perf_counter() - t0
-    assert torch.equal(back.sh, m.sh)
-    assert elapsed < 10, f"200k Gaussians took {elapsed:.1f} s to write and read"
+    _assert_models_identical(m, read_ply(tmp_path / "big.ply"))
 
 
 # ------------------------------------------------------------------------------------------
