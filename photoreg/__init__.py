@@ -23,9 +23,9 @@ from .errors import InputError, ModelsLeftOut, PhotoregError, RegistrationFailed
 _LAZY = {"Camera": "camera", "Sim3": "geometry.sim3", "umeyama": "geometry.sim3",
          "transform_model": "geometry.transform", "GaussianModel": "model", "RenderOutput": "rendering",
          "render": "rendering", "load_model": "io", "read_cameras": "io", "save_model": "io",
-         "write_cameras_json": "io", "RegistrationConfig": "registration.pipeline",
+         "write_cameras_json": "io", "RegistrationConfig": "registration.config",
          "RegistrationResult": "registration.pipeline", "register": "registration.pipeline",
-         "MultiConfig": "multi.graph", "MultiRegistrationResult": "multi.graph", "register_many": "multi.graph",
+         "MultiConfig": "multi.config", "MultiRegistrationResult": "multi.graph", "register_many": "multi.graph",
          "FinetuneConfig": "training.finetune", "FinetuneResult": "training.finetune", "finetune": "training.finetune",
          "fuse": "fusion.fuse", "register_fleet": "multi.fleet", "add_to_map": "multi.fleet",
          "FleetConfig": "multi.fleet"}

@@ -191,15 +191,20 @@ def _listed(parser):
     return [(a.dest, a.help) for a in sub._choices_actions]
 
 
-def test_top_level_help_needs_no_command_module():
-    """`photoreg --help` lists the commands without building their options (so torch is not imported:
-    1-3 s), with the same names and help in the same order as the full parser (the oracle); a command
-    given builds its own options in full."""
+def test_help_imports_no_torch():
+    """`photoreg --help` and `photoreg COMMAND --help` answer without importing torch (1-3 s): the
+    top-level listing has the same names and help in the same order as the full parser (the oracle),
+    and a command given builds its own options in full."""
     code = ("import sys\nfrom photoreg.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
             "print('torch' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr
     assert "register" in r.stdout and "exit status:" in r.stdout
+    for command in cli.COMMANDS:  # each command's own --help builds its options from torch-free modules
+        r = subprocess.run([sys.executable, "-c", code.replace("['--help']", f"[{command!r}, '--help']")], cwd=REPO,
+                           capture_output=True, text=True)
+        assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "False", (command, r.stdout[-300:], r.stderr)
+        assert command in r.stdout
     assert _listed(cli.build_parser("")) == _listed(cli.build_parser())
     _, full = _commands()
     for name in full:

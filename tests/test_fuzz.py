@@ -666,7 +666,7 @@ def stub_register(monkeypatch):
 
 def test_fuzz_ply_cameras_matrices(tmp_path, capsys, stub_register, monkeypatch):
     parser = cli.build_parser()  # argparse set-up is most of an in-process call's cost: build it once
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    monkeypatch.setattr(cli, "build_parser", lambda command=None: parser)
     r = random.Random(SEED)
     runner = Runner(capsys)
     bases = _bases()

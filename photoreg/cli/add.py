@@ -63,7 +63,7 @@ def cmd_add(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from ..registration.pipeline import RegistrationConfig
+    from ..registration.config import RegistrationConfig
     from .options import add_config_options
     from .register import REGISTRATION_HELP, _REG_CHOICES, _REG_SKIP
 

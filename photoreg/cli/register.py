@@ -109,7 +109,7 @@ def _dust3r_options(args) -> dict:
 def registration_config(args):
     from .options import config_from_args
     from ..rendering import gsplat_backend
-    from ..registration.pipeline import RegistrationConfig
+    from ..registration.config import RegistrationConfig
 
     if args.backend == "gsplat" and not gsplat_backend.available():
         raise InputError(None, "--backend gsplat needs a CUDA GPU and the gsplat package (pip install -e \".[cuda]\")")
@@ -119,7 +119,7 @@ def registration_config(args):
         cfg.retrieval_options["model"] = args.dinov2_model
     if dust3r:
         cfg.coarse_options = {**cfg.coarse_options, **dust3r}
-    from ..registration.pipeline import GENERATORS
+    from ..registration.config import GENERATORS
 
     unknown = [g for g in cfg.generators if g not in GENERATORS]
     if unknown:
@@ -138,7 +138,7 @@ def registration_config(args):
 
 def multi_config(args):
     from .options import config_from_args
-    from ..multi.graph import MultiConfig
+    from ..multi.config import MultiConfig
 
     mc = config_from_args(MultiConfig, args)
     if mc.max_pairs_per_model is not None and mc.max_pairs_per_model < 1:
@@ -434,8 +434,8 @@ def add_fleet_options(s) -> None:
 
 def add_registration_options(s, multi: bool = True):
     from .options import add_config_options
-    from ..multi.graph import MultiConfig
-    from ..registration.pipeline import RegistrationConfig
+    from ..multi.config import MultiConfig
+    from ..registration.config import RegistrationConfig
 
     s.add_argument("-o", "--output", required=True, help="output directory")
     s.add_argument("--seed", type=int, default=0, help="random seed (views, RANSAC); the same seed gives the same result")

@@ -7,14 +7,13 @@ Backends: "numba" (compiled CPU, explicit backward; the CPU default), "torch" (t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # torch and the backends are imported on first render: `photoreg info --help` needs BACKENDS only
+    import torch
 
-from ..camera import Camera
-from ..model import GaussianModel
-from . import gsplat_backend
-from .projection import project
-from .torch_backend import composite_dense, composite_tiled
+    from ..camera import Camera
+    from ..model import GaussianModel
 
 BACKENDS = ("auto", "numba", "torch", "dense", "gsplat")
 
@@ -43,6 +42,10 @@ def resolve_backend(backend: str, device=None) -> str:
         raise ValueError(f"unknown render backend {backend!r} (choose from {', '.join(BACKENDS)})")
     if backend != "auto":
         return backend
+    import torch
+
+    from . import gsplat_backend
+
     if gsplat_backend.available() and (device is None or torch.device(device).type == "cuda"):
         return "gsplat"
     return "numba" if _numba_composite() is not None else "torch"
@@ -54,6 +57,12 @@ def render(model: GaussianModel, camera: Camera, *, width: int | None = None, he
 
     width/height resize the camera (intrinsics scaled). `near` is in world units.
     """
+    import torch
+
+    from . import gsplat_backend
+    from .projection import project
+    from .torch_backend import composite_dense, composite_tiled
+
     if width is not None or height is not None:
         camera = camera.resized(width or round(camera.width * height / camera.height), height)
     backend = resolve_backend(backend, model.device)
