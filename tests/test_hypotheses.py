@@ -144,6 +144,69 @@ def test_shared_clouds_give_the_same_hypotheses(room_pair, room_hyps):
         geometric_agreement(room_pair.a, room_pair.b, Ts)
 
 
+def _brute_nearest(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Index of each src row's nearest dst row, by computing every distance (the oracle for the trees)."""
+    out = np.empty(len(src), np.int64)
+    for i in range(0, len(src), 256):
+        out[i:i + 256] = ((src[i:i + 256, None, :] - dst[None]) ** 2).sum(-1).argmin(1)
+    return out
+
+
+def _brute_pairs(src_p, src_n, src_c, dst_p, dst_n, dst_c, unit, thr, normal_cos, colour_scale):
+    j = _brute_nearest(np.concatenate([src_p / unit, src_c * colour_scale], 1),
+                       np.concatenate([dst_p / unit, dst_c * colour_scale], 1))
+    ok = (np.linalg.norm(dst_p[j] - src_p, axis=1) <= thr) & (np.abs((src_n * dst_n[j]).sum(1)) >= normal_cos)
+    return np.flatnonzero(ok), j[ok]
+
+
+@pytest.mark.parametrize("wrong", [False, True])
+def test_pairs_and_overlap_score_match_brute_force(room_pair, wrong):
+    """The colour-aware ICP pairs and the overlap score search their neighbours with pruned k-d tree
+    queries; the same pairs and fractions as nearest neighbours found by computing every distance,
+    at the true transform and at one 3 deg and 3 % off (fewer points paired, more searched in full)."""
+    from photoreg.registration.hypotheses import apply_np, model_clouds, overlap_score, symmetric_pairs
+
+    a, b = model_clouds(room_pair.a, room_pair.b, seed=0)
+    T = room_pair.truth
+    if wrong:
+        from scipy.spatial.transform import Rotation
+
+        # x -> c + 1.03 dR (T(x) - c), about A's centroid c
+        dR = torch.from_numpy(Rotation.from_rotvec(np.radians(3.0) * np.array([0.6, 0.0, 0.8])).as_matrix())
+        c = torch.from_numpy(a.points.mean(0))
+        T = Sim3(T.scale * 1.03, dR @ T.R, c + 1.03 * dR @ (T.t - c))
+    rng = np.random.default_rng(0)
+    ia = np.sort(rng.choice(len(a), 3000, replace=False))
+    ib = np.sort(rng.choice(len(b), 3000, replace=False))
+    xb, nb, cb = apply_np(T, b.points[ib]), b.normals[ib] @ T.R.numpy().T, b.colours[ib]
+    u, thr, cs = a.unit, 3.0 * a.unit, 100.0
+    from scipy.spatial import cKDTree
+
+    a6 = cKDTree(np.concatenate([a.points / u, a.colours * cs], 1))
+    x, q, m = symmetric_pairs(a, ia, xb, nb, cb, thr, 0.8, cs, a6)
+    sb, ja = _brute_pairs(xb, nb, cb, a.points, a.normals, a.colours, u, thr, 0.8, cs)
+    sa, jb = _brute_pairs(a.points[ia], a.normals[ia], a.colours[ia], xb, nb, cb, u, thr, 0.8, cs)
+    assert len(sb) + len(sa) > (50 if wrong else 2000)
+    np.testing.assert_array_equal(x, np.concatenate([xb[sb], xb[jb]]))
+    np.testing.assert_array_equal(q, np.concatenate([a.points[ja], a.points[ia][sa]]))
+    np.testing.assert_array_equal(m, np.concatenate([a.normals[ja], a.normals[ia][sa]]))
+    # the overlap score: every point of each side (no subsampling), brute-force neighbours in the
+    # (position / unit, RGB * units / colour_tol) space it documents
+    n = max(len(a), len(b))
+    o = overlap_score(a, b, T, units=3.0, max_points=n)
+    xa_all, na_all = apply_np(T, b.points), b.normals @ T.R.numpy().T
+    cw = 3.0 / 0.1
+    fr = []
+    for sp, sn, sc, dp, dn, dc in ((xa_all, na_all, b.colours, a.points, a.normals, a.colours),
+                                   (a.points, a.normals, a.colours, xa_all, na_all, b.colours)):
+        j = _brute_nearest(np.concatenate([sp / u, sc * cw], 1), np.concatenate([dp / u, dc * cw], 1))
+        inl = ((np.linalg.norm(dp[j] - sp, axis=1) <= 3.0 * u) & (np.abs((sn * dn[j]).sum(1)) >= 0.8)
+               & (np.linalg.norm(dc[j] - sc, axis=1) <= 0.1))
+        fr.append(inl.mean())
+    assert o["fraction_b"] == pytest.approx(fr[0], abs=1e-12) and o["fraction_a"] == pytest.approx(fr[1], abs=1e-12)
+    assert (o["fraction"] < 0.3) if wrong else (o["fraction"] > 0.3)
+
+
 def test_tiny_models_give_no_hypotheses(room):
     assert features3d.geometric_hypotheses(room.subset(torch.arange(5)), room) == []
 

@@ -128,10 +128,10 @@ def describe(cloud: Cloud, keypoints: np.ndarray, *, neighbours=NEIGHBOURS, colo
 def _match(da: np.ndarray, db: np.ndarray, ratio: float = RATIO) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correspondences (ia, ib, weight): mutual nearest neighbours (weight 1) plus ratio-test survivors."""
     ta, tb = torch.from_numpy(da).float(), torch.from_numpy(db).float()
-    D = torch.cdist(tb, ta).double()  # (Kb, Ka)
+    D = torch.cdist(tb, ta)  # (Kb, Ka); the two nearest both ways, then in double for the ratios
     v2, j2 = D.topk(2, dim=1, largest=False)
-    va2, ja2 = D.T.contiguous().topk(2, dim=1, largest=False)
-    va2, ja2 = va2.T, ja2.T
+    va2, ja2 = D.topk(2, dim=0, largest=False)
+    v2, va2 = v2.double(), va2.double()
     b2a = j2[:, 0].numpy()
     a2b = ja2[0].numpy()
     ib = np.arange(len(db))
@@ -186,10 +186,22 @@ def _inlier_scores(s, R, t, pa, na, pb, nb, w, thr, normal_cos, chunk=2048):
         sl = slice(i0, i0 + chunk)
         ss, tt = s[sl, None], t[sl]
         Rtt = np.einsum("nji,nj->ni", R[sl], tt)  # R^T t
-        err2 = (ss * ss * b2[None] + a2[None] + (tt * tt).sum(1)[:, None] - 2 * tt @ pa.T
-                + 2 * ss * (Rtt @ pb.T) - 2 * ss * (Rf[sl] @ PP.T))
-        cos = np.abs(Rf[sl] @ NN.T)
-        out[sl] = ((err2 < thr * thr) & (cos >= normal_cos)) @ w
+        # in place, in the order of ss^2 b2 + a2 + |t|^2 - 2 t.a + 2 s (R^T t).b - 2 s R:(a b^T)
+        err2 = ss * ss * b2[None]
+        err2 += a2[None]
+        err2 += (tt * tt).sum(1)[:, None]
+        err2 -= 2 * tt @ pa.T
+        term = Rtt @ pb.T
+        term *= 2 * ss
+        err2 += term
+        np.matmul(Rf[sl], PP.T, out=term)
+        term *= 2 * ss
+        err2 -= term
+        ok = err2 < thr * thr
+        np.matmul(Rf[sl], NN.T, out=term)
+        np.abs(term, out=term)
+        ok &= term >= normal_cos
+        out[sl] = ok @ w
     return out
 
 

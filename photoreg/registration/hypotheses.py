@@ -136,13 +136,34 @@ def apply_np(T: Sim3, p: np.ndarray) -> np.ndarray:
     return s * p @ R.T + t
 
 
-def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, unit, thr, normal_cos, colour_scale):
+def nearest(tree: cKDTree, q: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact nearest neighbours (distance, index) of q in tree: searched within bound first (a
+    bounded search prunes most of the tree), then without one for the points that found none."""
+    d, j = tree.query(q, distance_upper_bound=bound, workers=-1)
+    far = np.flatnonzero(~np.isfinite(d))
+    if len(far):
+        d[far], j[far] = tree.query(q[far], workers=-1)
+    return d, j
+
+
+def _within(tree: cKDTree, q: np.ndarray, r: float) -> np.ndarray:
+    """Indices of the points of q with a point of tree within r (a superset by 1e-9 r: rounding)."""
+    return np.flatnonzero(np.isfinite(tree.query(q, distance_upper_bound=r * (1 + 1e-9), workers=-1)[0]))
+
+
+def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, unit, thr, normal_cos, colour_scale, dst_tree3=None):
     """Nearest-neighbour pairs src -> dst within thr (3D) whose normals agree; with colour_scale > 0
-    the neighbour is searched in (position / unit, colour * colour_scale) space (dst_tree is then 6D)."""
+    the neighbour is searched in (position / unit, colour * colour_scale) space (dst_tree is then 6D,
+    dst_tree3 the 3D tree of dst_pts)."""
     if colour_scale > 0:
-        qry = np.concatenate([src_pts / unit, src_c * colour_scale], 1)
-        _, j = dst_tree.query(qry, workers=-1)
-        d = np.linalg.norm(dst_pts[j] - src_pts, axis=1)
+        # a point with no dst point within thr in 3D loses its pair whatever its 6D neighbour: only
+        # the others are searched in 6D (the same pairs, a fraction of the search)
+        cand = _within(dst_tree3 if dst_tree3 is not None else cKDTree(dst_pts), src_pts, thr)
+        qry = np.concatenate([src_pts[cand] / unit, src_c[cand] * colour_scale], 1)
+        j = np.full(len(src_pts), len(dst_pts))
+        j[cand] = nearest(dst_tree, qry, 2 * thr / unit)[1]
+        d = np.full(len(src_pts), np.inf)
+        d[cand] = np.linalg.norm(dst_pts[j[cand]] - src_pts[cand], axis=1)
         d[d > thr] = np.inf
     else:
         d, j = dst_tree.query(src_pts, distance_upper_bound=thr, workers=-1)
@@ -167,9 +188,10 @@ def symmetric_pairs(a: Cloud, ia: np.ndarray, xb: np.ndarray, nb: np.ndarray, cb
     u = a.unit
     pa, na, ca = a.points[ia], a.normals[ia], a.colours[ia]
     a_tree = a.tree if a_tree is None else a_tree
-    bt = cKDTree(np.concatenate([xb / u, cb * colour_scale], 1)) if colour_scale > 0 else cKDTree(xb)
-    sb, ja = _pairs(xb, nb, cb, a.points, a.normals, a_tree, u, thr, normal_cos, colour_scale)
-    sa, jb = _pairs(pa, na, ca, xb, nb, bt, u, thr, normal_cos, colour_scale)
+    bt3 = cKDTree(xb)
+    bt = cKDTree(np.concatenate([xb / u, cb * colour_scale], 1)) if colour_scale > 0 else bt3
+    sb, ja = _pairs(xb, nb, cb, a.points, a.normals, a_tree, u, thr, normal_cos, colour_scale, a.tree)
+    sa, jb = _pairs(pa, na, ca, xb, nb, bt, u, thr, normal_cos, colour_scale, bt3)
     return (np.concatenate([xb[sb], xb[jb]]), np.concatenate([a.points[ja], pa[sa]]),
             np.concatenate([a.normals[ja], na[sa]]))
 
@@ -258,9 +280,14 @@ def overlap_score(a: Cloud, b: Cloud, T: Sim3, *, units: float = 3.0, normal_cos
     def side(sp, sn, sc, dp, dn, dc):
         idx = np.arange(len(sp)) if len(sp) <= max_points else rng.choice(len(sp), max_points, replace=False)
         tree = cKDTree(np.concatenate([dp / u, dc * cw], 1))
-        _, j = tree.query(np.concatenate([sp[idx] / u, sc[idx] * cw], 1), workers=-1)
+        # an inlier's neighbour lies within units (position) and units (colour, scaled) in this space,
+        # so a point with no neighbour within units * sqrt(2) is no inlier: the search is bounded by that
+        dist6, j = tree.query(np.concatenate([sp[idx] / u, sc[idx] * cw], 1),
+                              distance_upper_bound=units * math.sqrt(2) * (1 + 1e-9), workers=-1)
+        found = np.isfinite(dist6)
+        j = np.where(found, j, 0)
         d = np.linalg.norm(dp[j] - sp[idx], axis=1)
-        inl = (d <= units * u) & (np.abs(np.einsum("ij,ij->i", sn[idx], dn[j])) >= normal_cos)
+        inl = found & (d <= units * u) & (np.abs(np.einsum("ij,ij->i", sn[idx], dn[j])) >= normal_cos)
         if colour_tol is not None:
             inl &= np.linalg.norm(dc[j] - sc[idx], axis=1) <= colour_tol
         return (inl.mean() if len(idx) else 0.0), d[inl]
