@@ -310,6 +310,12 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     config = config or RegistrationConfig()
     timings: dict = {}
     stages: dict = {}
+    if config.progress and precomputed is None and config.backend in ("auto", "numba"):
+        from ..rendering.kernel_cache import kernels_on_disk
+
+        if not kernels_on_disk():
+            _log(config, "first run after an install: compiling the CPU renderer's kernels (about a minute on "
+                         "two cores; later runs load them from numba's cache)")
     model_a, stages_input_a = _for_estimation(model_a, "model A", config)
     model_b, stages_input_b = _for_estimation(model_b, "model B", config)
     stages["input"] = {"a": stages_input_a, "b": stages_input_b}
