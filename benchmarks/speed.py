@@ -305,6 +305,10 @@ def _fmt_err(e):
     return f"{e['rot_deg']:.3f} deg / {e['trans_pct']:.3f} % / {e['scale_pct']:.3f} %"
 
 
+STAGES = ("views", "retrieval", "coarse", "hypotheses_features3d", "hypotheses_axes", "verify", "scale", "refine",
+          "total")  # register()'s timings, in the stage table
+
+
 def report(meta, results) -> str:
     L = [f"# Registration speed: this tree ({meta['head']}{' + uncommitted changes' if meta['dirty'] else ''}) "
          f"against {meta['baseline']}", "",
@@ -345,15 +349,16 @@ def report(meta, results) -> str:
                      + ", ".join(f"{r['wall_s']:.1f}" for r in rs)
                      + f" | {t.get('views', 0):.1f} | {t.get('refine', 0):.1f} | {_fmt_err(f.get('errors'))} |")
     L += ["", "## Stage timings (register()'s own, faster run; seconds)", "",
-          "| pair | install | views | retrieval | coarse | scale | refine | register total | process wall |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "Blank: a stage the install does not have (7dab60a has no view-free generators and no verifier).", "",
+          "| pair | install | views | retrieval | coarse | features3d | axes | verify | scale | refine | register total "
+          "| process wall |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         for label, r in res["best"].items():
             if r is None or "timings" not in r:
                 continue
             t = r["timings"]
-            L.append(f"| {name} | {label} | " + " | ".join(f"{t.get(k, 0):.2f}" for k in
-                                                            ("views", "retrieval", "coarse", "scale", "refine", "total"))
+            L.append(f"| {name} | {label} | " + " | ".join(f"{t[k]:.2f}" if k in t else "" for k in STAGES)
                      + f" | {r['wall_s']:.1f} |")
     L += ["", "## Per-stage profile of this tree (cProfile, top functions by own time; a separate run)", ""]
     for name, res in results.items():

@@ -227,7 +227,7 @@ CONFIDENCE_TERMS = {
 
 
 def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfig, extent_a: float,
-                    near_a: float, clouds=None) -> dict:
+                    near_a: float, clouds=None, renders_a: dict | None = None) -> dict:
     """How well B's mirror image fits A, against B itself: both verified at A's own viewpoints and in
     3D (verify.Verified.combined, as hypotheses are ranked), the mirror under the best of the
     view-free generators' hypotheses for it. ratio = mirror / B; a part and its mirror image cannot
@@ -248,7 +248,8 @@ def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfi
             found += _generator(name)(model_a, mirror, config.seed, (ca, cm))
         except (ArithmeticError, np.linalg.LinAlgError):
             pass
-    kw = dict(width=config.verify_width, n_views=config.verify_views, backend=config.backend, near=near_a)
+    kw = dict(width=config.verify_width, n_views=config.verify_views, backend=config.backend, near=near_a,
+              renders_a=renders_a)
     # A's viewpoints for both halves (B's cameras cannot be mirrored into proper cameras)
     own = verify(model_a, model_b, T, cams_a, [T.inverse().apply_to_camera(c) for c in cams_a], **kw)
     own.geometric = geometric_agreement(model_a, model_b, [T], clouds=(ca, cb))[0]
@@ -392,8 +393,9 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                                      {"rms": fit.rms, "pairs": int(len(fit.residuals)), "method": fit.method}))
     t0 = time.perf_counter()
     _log(config, f"verifying {len(hypotheses)} hypotheses")
+    renders_a: dict = {}  # A's renders by camera, shared by every verify() of this registration
     verify_kw = dict(extent_a=extent_a, width=config.verify_width, n_views=config.verify_views,
-                     backend=config.backend, near=near_a, seed=config.seed, clouds=clouds)
+                     backend=config.backend, near=near_a, seed=config.seed, clouds=clouds, renders_a=renders_a)
     ranked = rank_hypotheses(model_a, model_b, hypotheses, cams_a, cams_b, **verify_kw)
     timings["verify"] = time.perf_counter() - t0
     if not ranked:
@@ -517,7 +519,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     })
     t0 = time.perf_counter()
     final_v = verify(model_a, model_b, T_final, cams_a, cams_b, width=config.verify_width,
-                     n_views=config.verify_views, backend=config.backend, near=near_a)
+                     n_views=config.verify_views, backend=config.backend, near=near_a, renders_a=renders_a)
     timings["verify"] += time.perf_counter() - t0
     if config.refine and final_v.score < (1 - REFINED_WORSE) * best_v.score:
         # refinement is a polish: where it verifies clearly worse than the hypothesis it started from,
@@ -537,7 +539,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
                          "residual_ratio": float(residual / max(contrast, 1e-6))})
         final_v = best_v if T is T_coarse else verify(model_a, model_b, T_final, cams_a, cams_b,
                                                       width=config.verify_width, n_views=config.verify_views,
-                                                      backend=config.backend, near=near_a)
+                                                      backend=config.backend, near=near_a, renders_a=renders_a)
     elif config.refine:
         stages["refine"]["kept"] = True
     evidence["verify_final"] = float(final_v.score)
@@ -546,7 +548,8 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     # (needs a view-free generator: B's mirror image has no cameras of its own)
     if config.min_confidence <= conf < config.chirality_below and any(g != "keypoints" for g in config.generators):
         t0 = time.perf_counter()
-        stages["chirality"] = chirality_check(model_a, model_b, T_final, cams_a, config, extent_a, near_a, clouds)
+        stages["chirality"] = chirality_check(model_a, model_b, T_final, cams_a, config, extent_a, near_a, clouds,
+                                              renders_a)
         timings["chirality"] = time.perf_counter() - t0
         evidence["mirror_ratio"] = stages["chirality"]["ratio"]
         conf, weakest = confidence_from(evidence)

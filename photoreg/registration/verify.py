@@ -67,10 +67,19 @@ def _spread(cams: list[Camera], k: int) -> list[Camera]:
     return [cams[i] for i in idx]
 
 
+def _camera_key(cam: Camera) -> tuple:
+    return (cam.R.detach().numpy().tobytes(), cam.t.detach().numpy().tobytes(), str(cam.R.dtype), cam.fx, cam.fy,
+            cam.cx, cam.cy, cam.width, cam.height)
+
+
 def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list[Camera], cams_b: list[Camera],
            *, width: int = 64, n_views: int = 12, backend: str = "auto", near: float = 1e-3,
-           max_gaussians: int = 200_000) -> Verified:
-    """Agreement of A and T(B) at up to n_views viewpoints (half A's cameras, half B's moved by T)."""
+           max_gaussians: int = 200_000, renders_a: dict | None = None) -> Verified:
+    """Agreement of A and T(B) at up to n_views viewpoints (half A's cameras, half B's moved by T).
+
+    renders_a: a dict that keeps A's renders by camera between calls on the same model_a (A does not
+    move between hypotheses, so its render at its own cameras is the same for each: the same pixels,
+    rendered once)."""
     from ..rendering import render
 
     a = model_a.most_visible(max_gaussians)
@@ -82,7 +91,12 @@ def verify(model_a: GaussianModel, model_b: GaussianModel, T: Sim3, cams_a: list
     tot_agree = tot_cov = tot_d = tot_c = tot_s = 0.0
     with torch.no_grad():
         for cam in cams:
-            ra = render(a, cam, backend=backend, near=near)
+            key = (id(model_a), max_gaussians, backend, near, _camera_key(cam))
+            ra = renders_a.get(key) if renders_a is not None else None
+            if ra is None:
+                ra = render(a, cam, backend=backend, near=near)
+                if renders_a is not None:
+                    renders_a[key] = ra
             rb = render(b, cam, backend=backend, near=near)
             va, vb = ra.alpha.numpy() > 0.5, rb.alpha.numpy() > 0.5
             either = va | vb
