@@ -391,3 +391,50 @@ def test_kernels_on_disk_sees_a_cold_cache(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["False", "False", "True"]
+
+
+_CHILD = """
+import torch
+from photoreg.demo.scene import make_room
+from photoreg.geometry.sim3 import Sim3
+from photoreg.registration.refine import refine
+from photoreg.registration.views import choose_viewpoints
+from photoreg.rendering import jvp, numba_backend, projection
+
+room = make_room(seed=0, n_gaussians=3000)[0]
+cams, _ = choose_viewpoints(room, n=2, width=32, height=24)
+ext = float((room.means.max(0).values - room.means.min(0).values).norm())
+one = Sim3(torch.tensor(1.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+refine(room, room, one, cams, pivot=room.means.mean(0).double(), extent=ext, widths=(32,), max_iters=1)
+g = torch.Generator().manual_seed(0)
+x = [(torch.rand(8, 2, generator=g) * 16).requires_grad_(True), torch.tensor([[0.3, 0.0, 0.3]]).repeat(8, 1),
+     torch.rand(8, 3, generator=g).requires_grad_(True), torch.full((8,), 0.5), torch.rand(8, generator=g) + 1,
+     torch.full((8,), 5.0)]
+numba_backend.composite(*x, 16, 16, None)[0].sum().backward()
+for k in (projection._project_full_kernel, jvp._jvp_kernel, projection._project_fd_kernel,
+          numba_backend._backward_kernel):
+    f64 = lambda c: sum(n for sig, n in c.items() if "float64" in str(sig[0]))
+    print(k.py_func.__name__, f64(k.stats.cache_hits), f64(k.stats.cache_misses))
+"""
+
+
+def test_background_compile_fills_the_cache_a_registration_reads(tmp_path):
+    """What `python -m photoreg.rendering.kernel_cache` (the first run's helper process) compiles is what
+    the refinement and the fusion then load: in a process on the same (fresh) cache, a real refinement
+    and a real backward pass find every float64 late kernel in the cache and compile none of them
+    (numba's own per-dispatcher hit and miss counts are the oracle)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "photoreg.rendering.kernel_cache"], env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rows = [line.split() for line in r.stdout.strip().splitlines()]
+    assert [name for name, _, _ in rows] == ["_project_full_kernel", "_jvp_kernel", "_project_fd_kernel",
+                                             "_backward_kernel"]
+    for name, hits, misses in rows:
+        assert int(hits) >= 1 and int(misses) == 0, (name, hits, misses)

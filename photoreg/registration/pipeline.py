@@ -88,6 +88,17 @@ def _log(config, msg):
         print(f"[photoreg] {msg}", file=sys.stderr, flush=True)
 
 
+def _compile_ahead(config):
+    """On the first run after an install: the refinement's and the fusion's kernels compiled by a second
+    process while this one renders its views (rendering/kernel_cache.py); once per process."""
+    if config.backend in ("auto", "numba"):
+        from ..rendering.kernel_cache import compile_in_background
+
+        if compile_in_background():
+            _log(config, "first run after an install: compiling the CPU renderer's kernels, some in a second "
+                         "process (later runs load them from numba's cache)")
+
+
 def _sim3_summary(T: Sim3 | None) -> dict | None:
     return None if T is None else T.to_dict()
 
@@ -149,6 +160,7 @@ def _used_matches(coarse, cams_a, cams_b, max_per_pair: int = 400) -> list[dict]
 
 def prepare_views(model: GaussianModel, cameras: list[Camera] | None, config: RegistrationConfig):
     """(cameras, views) of one model exactly as register() renders them."""
+    _compile_ahead(config)
     _, extent, _ = robust_bounds(model)
     cams, shown, _ = _cameras_for(model, cameras, config, "")
     return cams, render_views(shown, cams, backend=config.backend, near=1e-3 * extent)
@@ -311,12 +323,7 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
     config = config or RegistrationConfig()
     timings: dict = {}
     stages: dict = {}
-    if config.progress and precomputed is None and config.backend in ("auto", "numba"):
-        from ..rendering.kernel_cache import kernels_on_disk
-
-        if not kernels_on_disk():
-            _log(config, "first run after an install: compiling the CPU renderer's kernels (about a minute on "
-                         "two cores; later runs load them from numba's cache)")
+    _compile_ahead(config)
     model_a, stages_input_a = _for_estimation(model_a, "model A", config)
     model_b, stages_input_b = _for_estimation(model_b, "model B", config)
     stages["input"] = {"a": stages_input_a, "b": stages_input_b}
