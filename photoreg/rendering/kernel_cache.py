@@ -48,8 +48,8 @@ def compile_in_background() -> bool:
     unless they are there already or this process started one before; True when one was started. Its
     output is discarded; should it fail, this process compiles them itself when it needs them, as it
     would have."""
-    if _STARTED or kernels_on_disk(_late_kernels()):
-        return False
+    if _STARTED or getattr(sys, "frozen", False) or kernels_on_disk(_late_kernels()):
+        return False  # (a frozen application's executable is not a Python that takes -m)
     _STARTED.append(True)
     try:
         subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
