@@ -30,6 +30,31 @@ def test_two_perturbed_parts_of_a_real_model_register_without_cameras(model):
     assert e["rot_deg"] < 2.0 and e["trans_pct"] < 2.0 and e["scale_pct"] < 2.0, e
 
 
+def test_inlier_rmse_is_the_answers_3d_inlier_distance_in_a_units(model):
+    """Without cameras the keypoint stage finds nothing (its RANSAC rmse is NaN, which inlier_rmse
+    reported before); inlier_rmse is now the final answer's: positive, at most the 3 A units an inlier
+    may be apart (its definition), and in A's units: with A scaled by 4 it is 4 times larger (the
+    two answers differ at the refinement's precision, which moves it by far less than the 10 % allowed)."""
+    import math
+
+    import torch
+
+    from photoreg.geometry.sim3 import Sim3
+    from photoreg.registration.hypotheses import model_clouds
+
+    p = make_pair(model, 0.5, seed=7)
+    r = register(p.a, p.b, config=CONFIG)
+    assert r.success, r.reason
+    assert math.isnan(r.stages["coarse"].get("rmse", math.nan))
+    unit = model_clouds(p.a, p.b, seed=0)[0].unit
+    assert 0 < r.inlier_rmse <= 3 * unit * (1 + 1e-9)
+    four = Sim3(torch.tensor(4.0, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+                torch.zeros(3, dtype=torch.float64))
+    r4 = register(transform_model(p.a, four), p.b, config=CONFIG)
+    assert r4.success, r4.reason
+    assert r4.inlier_rmse / r.inlier_rmse == pytest.approx(4.0, rel=0.1)
+
+
 def test_a_part_against_its_mirror_image_is_refused(model):
     import numpy as np
 

@@ -25,7 +25,7 @@ from ..fusion.fuse import fuse, fusion_mode
 from .config import GENERATORS, RegistrationConfig
 from .refine import GeometryTerm, refine
 from .scale import depth_ratio_rescale, scale_about
-from .hypotheses import Hypothesis, model_clouds
+from .hypotheses import Hypothesis, model_clouds, overlap_score
 from .verify import margins, rank_hypotheses, verify
 from .views import choose_viewpoints, crop, render_views, robust_bounds
 
@@ -55,7 +55,11 @@ class RegistrationResult:
 
     @property
     def inlier_rmse(self) -> float:
-        return float(self.stages.get("coarse", {}).get("rmse", math.nan))
+        """RMS distance (A's units) between the final answer's 3D inliers: Gaussian centres of B moved
+        into A's frame and of A within 3 of A's units (the median spacing of its centres), normals and
+        colours agreeing. NaN where there is no answer."""
+        final = self.stages.get("verify", {}).get("final", {})
+        return float(final.get("inlier_rmse", self.stages.get("coarse", {}).get("rmse", math.nan)))
 
     def fuse(self, model_a: GaussianModel, model_b: GaussianModel, mode: str = "auto",
              cameras: tuple | None = None) -> GaussianModel:
@@ -551,6 +555,13 @@ def register(model_a: GaussianModel, model_b: GaussianModel, cameras_a: list[Cam
         stages["refine"]["kept"] = True
     evidence["verify_final"] = float(final_v.score)
     stages["verify"]["final"] = final_v.to_dict()
+    # the answer's 3D inliers (centres of T(B) and A within 3 of A's units, normals and colours agreeing;
+    # hypotheses.overlap_score): inlier_rmse for every answer, whichever generator found it
+    if len(clouds[0]) >= 10 and len(clouds[1]) >= 10:
+        from .features3d import SCORE_UNITS
+
+        o = overlap_score(*clouds, T_final, units=SCORE_UNITS, seed=config.seed)
+        stages["verify"]["final"].update(inlier_fraction=o["fraction"], inlier_rmse=o["rms_units"] * clouds[0].unit)
     conf, weakest = confidence_from(evidence)
     # (needs a view-free generator: B's mirror image has no cameras of its own)
     if config.min_confidence <= conf < config.chirality_below and any(g != "keypoints" for g in config.generators):
