@@ -28,8 +28,9 @@ def _late_kernels() -> list:
 def kernels_on_disk(kernels=None) -> bool:
     """Whether numba's on-disk cache has an entry for each of `kernels` (numba dispatchers made with
     cache=True; default: the renderer's and the refinement's main kernels). False on the first run
-    after an install, or after their source changed. Where numba's cache internals are not as expected
-    the answer is True: no message is better than a wrong one."""
+    after an install. An index left from before an edit of the kernel's file counts as present (numba
+    then recompiles in this process, as it always did), and so does a cache whose internals are not as
+    expected: no message is better than a wrong one."""
     if kernels is None:
         from . import numba_backend
 
