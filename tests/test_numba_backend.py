@@ -374,7 +374,7 @@ def test_agrees_with_torch_backend_if_present():
 
 
 def test_kernels_on_disk_sees_a_cold_cache(tmp_path):
-    """In an empty numba cache (NUMBA_CACHE_DIR) the renderer's kernels are reported missing (so register
+    """In an empty numba cache (NUMBA_CACHE_DIR) the late kernels are reported missing (so register
     says it is compiling them); a cached function is reported missing before its first call and present
     after it (the call writes its cache entry)."""
     import os
@@ -384,9 +384,9 @@ def test_kernels_on_disk_sees_a_cold_cache(tmp_path):
     (tmp_path / "tiny_kernel.py").write_text("from numba import njit\n\n\n@njit(cache=True)\n"
                                               "def plus_one(x):\n    return x + 1\n")
     code = ("import sys\nsys.path.insert(0, sys.argv[1])\nimport tiny_kernel\n"
-            "from photoreg.rendering.kernel_cache import kernels_on_disk\n"
+            "from photoreg.rendering.kernel_cache import kernels_on_disk, late_kernels\n"
             "before = kernels_on_disk([tiny_kernel.plus_one])\ntiny_kernel.plus_one(1)\n"
-            "print(kernels_on_disk(), before, kernels_on_disk([tiny_kernel.plus_one]))\n")
+            "print(kernels_on_disk(late_kernels()), before, kernels_on_disk([tiny_kernel.plus_one]))\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -11,6 +11,7 @@ from ..errors import InputError
 
 
 def cmd_add(args) -> int:
+    from ..fusion.fuse import NEEDS_CAMERAS
     from ..io import load_model, read_cameras
     from ..io.registration_file import write_outputs
     from ..io.safe import prepare_outdir
@@ -25,7 +26,7 @@ def cmd_add(args) -> int:
         raise InputError(map_dir, "not a map: no registration.json here (write one with photoreg register "
                                   "--engine inprocess|ray -o MAP_DIR)")
     the_map = read_map(map_dir)  # InputError for a map that is not a fleet's
-    if args.fuse in ("visibility", "distill"):  # refused before any work, as photoreg register does
+    if args.fuse in NEEDS_CAMERAS:  # refused before any work, as photoreg register does
         missing = [Path(f).name for f, c in zip(the_map["files"], the_map["cameras"]) if c is None]
         missing += [] if args.cameras else [Path(args.model).name]
         if missing:

@@ -198,7 +198,9 @@ def cmd_register(args) -> int:
             cam_files[k] = given
     if len(paths) > 2 and getattr(args, "points", None):
         raise InputError(None, "--points is for two models")
-    if args.fuse in ("visibility", "distill") and not all(cam_files):
+    from ..fusion.fuse import NEEDS_CAMERAS
+
+    if args.fuse in NEEDS_CAMERAS and not all(cam_files):
         missing = ", ".join(p for p, f in zip(paths, cam_files) if not f)
         raise InputError(None, f"--fuse {args.fuse} needs every model's cameras (--cameras MODEL=FILE, or "
                                f"--cameras-a/--cameras-b for two); none for {missing}")

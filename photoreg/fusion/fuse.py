@@ -12,6 +12,7 @@ from ..model import GaussianModel
 from .visibility import VISIBILITY_MARGIN, visibility_keep
 
 FUSE_MODES = ("select", "visibility", "concat", "resolve", "distill")
+NEEDS_CAMERAS = ("visibility", "distill")  # modes that need every model's cameras
 
 
 # "auto" uses select up to this many Gaussians in all: its cost grows with them faster than visibility's
@@ -70,7 +71,7 @@ def fuse(models: list[GaussianModel], transforms: list[Sim3], *, mode: str = "co
     placed_cams = None
     if cameras is not None and len(cameras) == len(models) and all(c for c in cameras):
         placed_cams = [[T.detach().apply_to_camera(c) for c in cams] for cams, T in zip(cameras, transforms)]
-    if mode in ("visibility", "distill") and len(placed) > 1 and placed_cams is None:
+    if mode in NEEDS_CAMERAS and len(placed) > 1 and placed_cams is None:
         raise ValueError(f"{mode} fusion needs every model's cameras")
     if mode == "distill" and len(placed) > 1:
         from .distill import distill_fuse  # a training run; only when asked for

@@ -151,14 +151,14 @@ def _within(tree: cKDTree, q: np.ndarray, r: float) -> np.ndarray:
     return np.flatnonzero(np.isfinite(tree.query(q, distance_upper_bound=r * (1 + 1e-9), workers=-1)[0]))
 
 
-def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, unit, thr, normal_cos, colour_scale, dst_tree3=None):
+def _pairs(src_pts, src_n, src_c, dst_pts, dst_n, dst_tree, dst_tree3, unit, thr, normal_cos, colour_scale):
     """Nearest-neighbour pairs src -> dst within thr (3D) whose normals agree; with colour_scale > 0
     the neighbour is searched in (position / unit, colour * colour_scale) space (dst_tree is then 6D,
     dst_tree3 the 3D tree of dst_pts)."""
     if colour_scale > 0:
         # a point with no dst point within thr in 3D loses its pair whatever its 6D neighbour: only
         # the others are searched in 6D (the same pairs, a fraction of the search)
-        cand = _within(dst_tree3 if dst_tree3 is not None else cKDTree(dst_pts), src_pts, thr)
+        cand = _within(dst_tree3, src_pts, thr)
         qry = np.concatenate([src_pts[cand] / unit, src_c[cand] * colour_scale], 1)
         j = np.full(len(src_pts), len(dst_pts))
         j[cand] = nearest(dst_tree, qry, 2 * thr / unit)[1]
@@ -190,8 +190,8 @@ def symmetric_pairs(a: Cloud, ia: np.ndarray, xb: np.ndarray, nb: np.ndarray, cb
     a_tree = a.tree if a_tree is None else a_tree
     bt3 = cKDTree(xb)
     bt = cKDTree(np.concatenate([xb / u, cb * colour_scale], 1)) if colour_scale > 0 else bt3
-    sb, ja = _pairs(xb, nb, cb, a.points, a.normals, a_tree, u, thr, normal_cos, colour_scale, a.tree)
-    sa, jb = _pairs(pa, na, ca, xb, nb, bt, u, thr, normal_cos, colour_scale, bt3)
+    sb, ja = _pairs(xb, nb, cb, a.points, a.normals, a_tree, a.tree, u, thr, normal_cos, colour_scale)
+    sa, jb = _pairs(pa, na, ca, xb, nb, bt, bt3, u, thr, normal_cos, colour_scale)
     return (np.concatenate([xb[sb], xb[jb]]), np.concatenate([a.points[ja], pa[sa]]),
             np.concatenate([a.normals[ja], na[sa]]))
 

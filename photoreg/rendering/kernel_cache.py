@@ -17,7 +17,8 @@ import subprocess
 import sys
 
 
-def _late_kernels() -> list:
+def late_kernels() -> list:
+    """The kernels a registration first needs after its views: the helper process compiles these."""
     from . import jvp, numba_backend, projection
 
     return [k for k in (getattr(projection, "_project_full_kernel", None), jvp._jvp_kernel,
@@ -25,16 +26,11 @@ def _late_kernels() -> list:
             if k is not None]
 
 
-def kernels_on_disk(kernels=None) -> bool:
+def kernels_on_disk(kernels) -> bool:
     """Whether numba's on-disk cache has an entry for each of `kernels` (numba dispatchers made with
-    cache=True; default: the renderer's and the refinement's main kernels). False on the first run
-    after an install. An index left from before an edit of the kernel's file counts as present (numba
-    then recompiles in this process, as it always did), and so does a cache whose internals are not as
-    expected: no message is better than a wrong one."""
-    if kernels is None:
-        from . import numba_backend
-
-        kernels = [numba_backend._forward_kernel] + _late_kernels()
+    cache=True). False on the first run after an install. An index left from before an edit of the
+    kernel's file counts as present (numba then recompiles in this process, as it always did), and so
+    does a cache whose internals are not as expected: no message is better than a wrong one."""
     try:
         return all(os.path.exists(k._cache._cache_file._index_path) for k in kernels)
     except AttributeError:
@@ -49,7 +45,7 @@ def compile_in_background() -> bool:
     unless they are there already or this process started one before; True when one was started. Its
     output is discarded; should it fail, this process compiles them itself when it needs them, as it
     would have."""
-    if _STARTED or getattr(sys, "frozen", False) or kernels_on_disk(_late_kernels()):
+    if _STARTED or getattr(sys, "frozen", False) or kernels_on_disk(late_kernels()):
         return False  # (a frozen application's executable is not a Python that takes -m)
     _STARTED.append(True)
     try:
