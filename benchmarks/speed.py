@@ -117,6 +117,22 @@ def sh(cmd, **kw):
     return subprocess.run(cmd, check=True, text=True, capture_output=True, **kw)
 
 
+def short_commit(rev: str = "HEAD") -> str:
+    return sh(["git", "-C", str(ROOT), "rev-parse", "--short", rev]).stdout.strip()
+
+
+def machine_meta(**fields) -> dict:
+    """fields plus the machine and the moment (for benchmarks/startup.py and viewfree.py's JSON)."""
+    return {**fields, "cpus": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+
+
+def write_results(out: str, doc: dict, lines: list[str]) -> None:
+    """out.json (doc) and out.md (lines), and the table on stdout."""
+    Path(out).with_suffix(".json").write_text(json.dumps(doc, indent=1))
+    Path(out).with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def install_baseline(commit: str, work: Path) -> tuple[Path, Path]:
     """(python of the baseline's venv, its source tree), made once per commit."""
     src, venv = work / f"src-{commit}", work / f"venv-{commit}"
@@ -249,8 +265,7 @@ def main():
     work.mkdir(parents=True, exist_ok=True)
     names = [p for p in args.pairs.split(",") if p]
     base_names = set(names if args.baseline_pairs is None else args.baseline_pairs.split(","))
-    commit = sh(["git", "-C", str(ROOT), "rev-parse", "--short", args.baseline]).stdout.strip()
-    head = sh(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"]).stdout.strip()
+    commit, head = short_commit(args.baseline), short_commit()
     dirty = bool(sh(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"]).stdout.strip())
     base_py, base_src = install_baseline(commit, work)
     installs = {"baseline": (str(base_py), base_src), "new": (sys.executable, ROOT)}

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -23,7 +22,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import NEUTRAL, ROOT, RESULTS, _env, install_baseline  # noqa: E402
+from speed import (NEUTRAL, ROOT, RESULTS, _env, install_baseline, machine_meta, short_commit,  # noqa: E402
+                   write_results)
 
 COMMANDS = [["--help"], ["--version"], ["register", "--help"], ["info", "--help"], ["demo", "--help"]]
 CLI = "from photoreg.cli import main; main()"
@@ -52,8 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=str(Path.home() / ".cache" / "photoreg" / "speed"))
     ap.add_argument("--out", default=str(RESULTS / "startup"))
     args = ap.parse_args(argv)
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()
+    head = short_commit()
     base_py, base_src = install_baseline(args.baseline, Path(args.work))
     installs = {args.baseline: (str(base_py), base_src), "this tree": (sys.executable, ROOT)}
     rows = []
@@ -69,9 +68,7 @@ def main(argv=None) -> int:
                          "median_s": statistics.median(times[k]), "runs": times[k],
                          "imports_torch": imports_torch(py, tree, cmd)})
         print(json.dumps(rows[-2:]), flush=True)
-    meta = {"head": head, "baseline": args.baseline, "repeats": args.repeats, "cpus": os.cpu_count(),
-            "load_avg_at_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    Path(args.out).with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    meta = machine_meta(head=head, baseline=args.baseline, repeats=args.repeats)
     lines = [f"# Command-line start-up: this tree ({head}) against {args.baseline}", "",
              f"`python benchmarks/startup.py` ({meta['date']}): each command from each install, alternating, "
              f"{args.repeats} runs each after a warm-up; {meta['cpus']} cores shared with other work (load average at "
@@ -83,8 +80,7 @@ def main(argv=None) -> int:
             ratio = f"**{b['median_s'] / t['median_s']:.1f}x**" if r is t else ""
             lines.append(f"| `{r['command']}` | {r['install']} | {r['min_s']:.2f} | {r['median_s']:.2f} | "
                          f"{'yes' if r['imports_torch'] else 'no'} | {ratio} |")
-    Path(args.out).with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(args.out, {"meta": meta, "rows": rows}, lines)
     return 0
 
 

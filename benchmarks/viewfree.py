@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import NEUTRAL, RESULTS, ROOT, _env, install_baseline  # noqa: E402
+from speed import (NEUTRAL, RESULTS, ROOT, _env, install_baseline, machine_meta, short_commit,  # noqa: E402
+                   write_results)
 
 WILD = ROOT.parent / "shared" / "data" / "wild"
 MODELS = {"leica": WILD / "leica_sofort_top8192" / "leica-sofort-top8192.ply",
@@ -85,8 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(RESULTS / "viewfree"))
     args = ap.parse_args(argv)
     work = Path(args.work)
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()
+    head = short_commit()
     base_py, base_src = install_baseline(args.baseline, work)
     folder = work / "viewfree-pairs"
     models = {k: v for k, v in MODELS.items() if v.exists()}
@@ -108,9 +106,7 @@ def main(argv=None) -> int:
         same = all(r[key]["answer"] == b[0][key]["answer"] for r in b + t)
         rows.append({"case": key, "baseline_s": fb, "this_s": ft, "same_answer": same})
     tb, tt = sum(r["baseline_s"] for r in rows), sum(r["this_s"] for r in rows)
-    meta = {"head": head, "baseline": args.baseline, "rounds": args.rounds, "cpus": os.cpu_count(),
-            "load_avg_at_end": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    Path(args.out).with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows, "runs": runs}, indent=1))
+    meta = machine_meta(head=head, baseline=args.baseline, rounds=args.rounds)
     lines = [f"# View-free generators: this tree ({head}) against {args.baseline}", "",
              f"`python benchmarks/viewfree.py` ({meta['date']}): {args.rounds} rounds, alternating installs, the "
              f"fastest round kept; {meta['cpus']} cores shared with other work (load average at the end "
@@ -122,8 +118,7 @@ def main(argv=None) -> int:
                      f"{r['baseline_s'] / r['this_s']:.2f}x | {'yes' if r['same_answer'] else '**no**'} |")
     lines.append(f"| **all** | {tb:.2f} | {tt:.2f} | **{tb / tt:.2f}x** | "
                  f"{'yes' if all(r['same_answer'] for r in rows) else '**no**'} |")
-    Path(args.out).with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(args.out, {"meta": meta, "rows": rows, "runs": runs}, lines)
     return 0
 
 
