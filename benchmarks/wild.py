@@ -28,6 +28,10 @@ Gaussian is an exact copy of the other part's), the second moved by a random Sim
            generator tables
 Negatives: parts of two different models; two disjoint parts of one model (a gap of 20 % between the
 cuts); a part against its own mirror image (moved by a random Sim(3)).
+Decoys: a wild, demo or trained pair registered with every hypothesis within 10 deg / 10 % of the truth
+taken away before the verifier ranks them (without_truth): what register() reports when its generators
+miss, as they do on fox without cameras; any reported success is a false success (seeds 0-4 of the wild
+and demo pairs, the trained pairs at seed 0).
 
 Tuning and hold-out: parameters (confidence terms, verifier tolerances, viewpoint scores) were chosen on
 the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout" (yashica, leica seeds
@@ -41,6 +45,7 @@ is a false success.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -266,6 +271,31 @@ def negative_case(kind, source, seed):
     raise ValueError(kind)
 
 
+@contextlib.contextmanager
+def without_truth(truth: Sim3, extent: float, deg: float = 10.0, pct: float = 10.0):
+    """register() as if its generators had missed: every hypothesis within deg / pct (rotation, scale) of
+    the truth is taken away before the verifier ranks them. Yields [how many were taken away]."""
+    import photoreg.registration.pipeline as pipeline
+
+    ranked, taken = pipeline.rank_hypotheses, [0]
+
+    def rank_without_truth(model_a, model_b, hypotheses, *args, **kw):
+        keep = []
+        for h in hypotheses:
+            e = errors(h.transform, truth, model_b.means, extent)
+            if e["rot_deg"] < deg and e["scale_pct"] < pct:
+                taken[0] += 1
+            else:
+                keep.append(h)
+        return ranked(model_a, model_b, keep, *args, **kw)
+
+    pipeline.rank_hypotheses = rank_without_truth
+    try:
+        yield taken
+    finally:
+        pipeline.rank_hypotheses = ranked
+
+
 def build_cases(args) -> list[dict]:
     cases = []
     seeds = range(args.seeds)
@@ -307,14 +337,28 @@ def build_cases(args) -> list[dict]:
                     for cams in (True, False):
                         cases.append(dict(kind="trained", source=scene, overlap=level, pairing=kind, seed=0,
                                           cameras=cams))
+    if "decoy" in kinds:
+        for source in WILD:
+            for ov in overlaps:
+                for seed in range(min(args.seeds, 5)):
+                    cases.append(dict(kind="decoy", of="wild", source=source, overlap=ov, seed=seed, cameras=False))
+        for ov in [o for o in overlaps if o >= 0.3]:
+            for seed in range(min(args.seeds, 3) + args.demo_holdout):
+                for cams in (True, False):
+                    cases.append(dict(kind="decoy", of="demo", source="demo", overlap=ov, seed=seed, cameras=cams))
+        for scene in args.trained_scenes.split(","):
+            for kind, level in (("shared", "moderate"), ("shared", "low"), ("disjoint", "moderate")):
+                for cams in (True, False):
+                    cases.append(dict(kind="decoy", of="trained", source=scene, overlap=level, pairing=kind, seed=0,
+                                      cameras=cams))
     if "negative" in kinds:
         for source in WILD:
             for neg in ("different", "disjoint", "mirror"):
                 for seed in range(max(1, args.seeds // 2)):
                     cases.append(dict(kind="negative", source=source, negative=neg, seed=seed, cameras=False))
     for c in cases:
-        c["split"] = split_of(c["source"], c["seed"], c["kind"])
-        c["id"] = "/".join(str(c[k]) for k in ("kind", "source", "overlap", "pairing", "negative", "seed", "cameras")
+        c["split"] = split_of(c["source"], c["seed"], c.get("of", c["kind"]))
+        c["id"] = "/".join(str(c[k]) for k in ("kind", "of", "source", "overlap", "pairing", "negative", "seed", "cameras")
                            if k in c)
     return cases
 
@@ -351,6 +395,8 @@ def run_case(case: dict, config) -> dict:
 
     if case["kind"] == "sectors":
         return run_sectors(case, config)
+    if case["kind"] == "decoy":
+        return run_decoy(case, config)
     pair = None
     if case["kind"] in ("wild", "ablation"):
         pair = case_pair(case)
@@ -386,6 +432,30 @@ def run_case(case: dict, config) -> dict:
     return out
 
 
+def run_decoy(case: dict, config) -> dict:
+    from photoreg.registration.pipeline import register
+
+    if case["of"] == "wild":
+        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
+    elif case["of"] == "demo":
+        a, b, ca, cb, truth = demo_case(case["overlap"], case["seed"], case["cameras"])
+    else:
+        a, b, ca, cb, truth = trained_case(case["source"], case["pairing"], case["overlap"], case["seed"],
+                                           case["cameras"])
+    ext = robust_extent(a.means)
+    t0 = time.perf_counter()
+    with without_truth(truth, ext) as taken:
+        r = register(a, b, ca, cb, config=config)
+    hyps = r.stages.get("hypotheses", [])
+    return {**case, "reported_success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
+            "seconds": time.perf_counter() - t0, "evidence": r.evidence, "timings": r.timings,
+            "n_gaussians": [len(a), len(b)], "taken_away": taken[0],
+            "errors": errors(r.transform, truth, b.means, ext) if r.transform is not None else None,
+            "hypotheses": [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"],
+                            "geometric": h["verified"].get("geometric"),
+                            "transform": {k: h["transform"][k] for k in ("matrix", "scale")}} for h in hyps]}
+
+
 # ------------------------------------------------------------------------------------------------
 # report
 # ------------------------------------------------------------------------------------------------
@@ -400,7 +470,7 @@ def _pct(v, q):
 def summarise(rows):
     groups = {}
     for r in rows:
-        if r["kind"] == "negative":
+        if r["kind"] in ("negative", "decoy"):
             continue
         key = (r["split"], r["kind"] + ("/" + r["pairing"] if "pairing" in r else ""), str(r["overlap"]),
                "cameras" if r["cameras"] else "no cameras")
@@ -431,6 +501,9 @@ def negatives(rows):
     for r in rows:
         if r["kind"] == "negative":
             groups.setdefault((r["split"], r["source"], r["negative"]), []).append(r)
+        elif r["kind"] == "decoy":  # the answer is wrong by construction
+            groups.setdefault((r["split"], r["source"], f"decoy ({r['of']}{', cameras' if r['cameras'] else ''})"),
+                              []).append(r)
     for key in sorted(groups):
         g = groups[key]
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(g)} | {sum(r['reported_success'] for r in g)} | "
@@ -440,12 +513,12 @@ def negatives(rows):
 
 def calibration(rows):
     bins = [0.0, 0.25, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01]
-    lines = ["| confidence | n | within 0.5 deg / 0.5 % / 0.5 % | within 2 deg / 2 % / 2 % | negatives |",
+    lines = ["| confidence | n | within 0.5 deg / 0.5 % / 0.5 % | within 2 deg / 2 % / 2 % | negatives and decoys |",
              "|---|---|---|---|---|"]
     for lo, hi in zip(bins[:-1], bins[1:]):
         # the benchmark's pairs only
         g = [r for r in rows if lo <= r["confidence"] < hi and r["kind"] not in ("sectors", "ablation")]
-        pos = [r for r in g if r["kind"] != "negative"]
+        pos = [r for r in g if r["kind"] not in ("negative", "decoy")]
         tight = sum(_within(r["errors"], TIGHT) for r in pos)
         loose = sum(_within(r["errors"], OK) for r in pos)
         frac = (lambda k: f"{k}/{len(pos)} ({100 * k / len(pos):.0f} %)" if pos else "-")
@@ -464,7 +537,7 @@ def generators(rows):
              "the depth ratio had a good one |", "|---|---|---|---|---|---|---|---|---|---|"]
     groups = {}
     for r in rows:
-        if r["kind"] not in ("negative", "sectors", "ablation"):
+        if r["kind"] not in ("negative", "sectors", "ablation", "decoy"):
             groups.setdefault(r["kind"] + ("" if not r["cameras"] else " (cameras)"), []).append(r)
     for key in sorted(groups):
         g = groups[key]
@@ -515,6 +588,15 @@ def markdown(rows, machine) -> str:
     return "\n".join(out)
 
 
+NOTES_MARK = "<!-- generated above by benchmarks/wild.py; the notes below are kept when it rewrites this file -->"
+
+
+def with_notes(md: str, path: Path) -> str:
+    """md followed by the notes of the file at path (everything below NOTES_MARK), if it has them."""
+    old = path.read_text() if path.is_file() else ""
+    return md + "\n" + NOTES_MARK + old.split(NOTES_MARK, 1)[1] if NOTES_MARK in old else md
+
+
 def machine_line() -> str:
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
     return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}"
@@ -524,7 +606,7 @@ def main(argv=None):
     from photoreg.registration.pipeline import RegistrationConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--kinds", default="wild,demo,negative,trained")
+    ap.add_argument("--kinds", default="wild,demo,negative,trained,decoy")
     ap.add_argument("--seeds", type=int, default=10, help="seeds per source and overlap (tune: leica 0-4)")
     ap.add_argument("--demo-holdout", type=int, default=2, help="demo seeds after the 3 tuning ones")
     ap.add_argument("--overlaps", default="0.15,0.3,0.5")
@@ -572,7 +654,7 @@ def main(argv=None):
         tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
         os.replace(tmp, path)
     md = markdown(rows, machine)
-    out.with_suffix(".md").write_text(md)
+    out.with_suffix(".md").write_text(with_notes(md, out.with_suffix(".md")))
     print(md)
 
 

@@ -258,6 +258,33 @@ def test_confidence_is_measured_against_the_pairs_own_chance_level():
     assert confidence_from(at_chance)[0] <= 0.25
 
 
+def test_confidence_is_capped_by_its_weakest_term(monkeypatch):
+    """One term barely above the level of wrong answers must not carry a registration on the others:
+    with four terms at 1, the geometric mean of a fifth at 0.05 is 0.55, above the success threshold.
+    Oracle: the closed form, min(geometric mean, 0.25 + 2.5 * weakest term), and the cap's two ends (0.25
+    where a term is 0, as before; no effect from a weakest term of 0.3 up)."""
+    from photoreg.registration import pipeline
+    from photoreg.registration.config import RegistrationConfig
+
+    def conf_with(values):
+        monkeypatch.setattr(pipeline, "CONFIDENCE_TERMS", {f"t{i}": (lambda e, v=v: v) for i, v in enumerate(values)})
+        return pipeline.confidence_from({})
+
+    threshold = RegistrationConfig().min_confidence
+    for weak in (0.0, 0.01, 0.05, 0.09, 0.1, 0.2, 0.3, 0.6, 1.0):
+        values = [1.0, 1.0, weak, 1.0, 1.0]
+        mean = max(weak, 1e-6) ** (1 / 5)
+        conf, weakest = conf_with(values)
+        assert weakest == "t2" or weak == 1.0
+        assert conf == pytest.approx(min(mean, 0.25 + 2.5 * weak), abs=1e-12)
+        assert (conf >= threshold) == (weak >= 0.1 - 1e-12)
+    assert conf_with([0.3, 0.9, 0.8, 1.0, 0.7])[0] == pytest.approx((0.3 * 0.9 * 0.8 * 0.7) ** (1 / 5))  # no cap
+    # as the weakest term leaves 0 the confidence rises with it, never above the cap: 0.05 is not a success
+    w = np.linspace(0.0, 0.4, 401)
+    steps = np.array([conf_with([1.0, 1.0, 1.0, 1.0, x])[0] for x in w])
+    assert (np.diff(steps) >= 0).all() and (steps <= 0.25 + 2.5 * w + 1e-12).all()
+
+
 def test_the_chance_level_leaves_out_the_answers_near_misses():
     """Chance is what answers unrelated to the best verify at. Hypotheses a few degrees from it lay much
     of the same surface onto A and verify nearly as well (a room seen from its cameras); counted as

@@ -296,14 +296,22 @@ def scale_tie_note(ranked: list, rivals) -> str:
             f"({v1.score:.3f} against {v2.score:.3f})")
 
 
+# the confidence is at most WEAKEST_CAP[0] + WEAKEST_CAP[1] * (the weakest term): 0.25 where a term is at
+# the level of wrong answers, rising to no cap at 0.3, so that a success (0.5) needs every term at least
+# 0.1. A hard cap at 0 alone let one term barely above it pass: with the other four at 1, a term at 0.03
+# gave 0.50 (the geometric mean). On wild.py's tune split, answers with the true hypotheses taken away
+# (the "decoy" kind) have four terms at 1 and the photometric term at 0; the weakest term of a right
+# tune answer is at least 0.22.
+WEAKEST_CAP = (0.25, 2.5)
+
+
 def confidence_from(evidence: dict) -> tuple[float, str]:
     """Combine independent evidence into a confidence in [0, 1] and the weakest reason: the geometric
-    mean of the terms, at most 0.25 when any term is 0."""
+    mean of the terms, capped by the weakest term (WEAKEST_CAP)."""
     terms = {k: float(np.clip(f(evidence), 0, 1)) for k, f in CONFIDENCE_TERMS.items()}
     weakest = min(terms, key=terms.get)
     conf = float(np.prod([max(v, 1e-6) for v in terms.values()]) ** (1.0 / len(terms)))
-    if min(terms.values()) == 0:
-        conf = min(conf, 0.25)
+    conf = min(conf, WEAKEST_CAP[0] + WEAKEST_CAP[1] * terms[weakest])
     if evidence.get("mirror_ratio", 0.0) >= 1.0:  # B's mirror image fits as well (chirality_check)
         conf, weakest = min(conf, 0.25), "chirality"
     return conf, weakest
