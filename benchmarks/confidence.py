@@ -79,8 +79,8 @@ def summarize(runs: list[dict], threshold: float) -> str:
         "# Failure detection: confidence on overlapping and non-overlapping pairs",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, CPU only, "
-        "shared with other jobs. Default `RegistrationConfig` (SIFT retrieval, keypoint coarse Sim(3), "
-        f"LM refinement), threshold min_confidence = {threshold}. Demo scenes of 40k Gaussians; B under a random "
+        "shared with other jobs. Default `RegistrationConfig` (hypotheses from SIFT keypoints, features3d and "
+        f"axes, one verifier, photometric refinement), threshold min_confidence = {threshold}. Demo scenes of 40k Gaussians; B under a random "
         "Sim(3) (scale log-uniform in [0.2, 5]).",
         "",
         "Positives: `make_demo_pair(overlap, seed)`, seeds 100.. (unseen by the tests and by the threshold choice), "
