@@ -395,27 +395,28 @@ def run_case(case: dict, config) -> dict:
 
     if case["kind"] == "sectors":
         return run_sectors(case, config)
-    if case["kind"] == "decoy":
-        return run_decoy(case, config)
+    kind = case.get("of", case["kind"])  # a decoy is its pair's case, registered without_truth
     pair = None
-    if case["kind"] in ("wild", "ablation"):
+    if kind in ("wild", "ablation"):
         pair = case_pair(case)
         a, b, ca, cb, truth = pair.a, pair.b, None, None, pair.truth
-    elif case["kind"] == "lowtex":
+    elif kind == "lowtex":
         a, b, ca, cb, truth = lowtex_case(case["overlap"], case["seed"], case["cameras"])
-    elif case["kind"] == "demo":
+    elif kind == "demo":
         a, b, ca, cb, truth = demo_case(case["overlap"], case["seed"], case["cameras"])
-    elif case["kind"] == "trained":
+    elif kind == "trained":
         a, b, ca, cb, truth = trained_case(case["source"], case["pairing"], case["overlap"], case["seed"],
                                            case["cameras"])
     else:
         (a, b), ca, cb, truth = negative_case(case["negative"], case["source"], case["seed"]), None, None, None
+    decoy = case["kind"] == "decoy"
     t0 = time.perf_counter()
-    r = register(a, b, ca, cb, config=config)
+    with without_truth(truth, robust_extent(a.means)) if decoy else contextlib.nullcontext() as taken:
+        r = register(a, b, ca, cb, config=config)
     seconds = time.perf_counter() - t0
     out = {**case, "reported_success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
            "seconds": seconds, "evidence": r.evidence, "timings": r.timings,
-           "n_gaussians": [len(a), len(b)]}
+           "n_gaussians": [len(a), len(b)], **({"taken_away": taken[0]} if decoy else {})}
     hyps = r.stages.get("hypotheses", [])
     out["hypotheses"] = [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"],
                           "geometric": h["verified"].get("geometric"),
@@ -430,30 +431,6 @@ def run_case(case: dict, config) -> dict:
     if pair is not None:
         out["floor_errors"] = floor_errors(pair)
     return out
-
-
-def run_decoy(case: dict, config) -> dict:
-    from photoreg.registration.pipeline import register
-
-    if case["of"] == "wild":
-        a, b, ca, cb, truth = wild_case(case["source"], case["overlap"], case["seed"])
-    elif case["of"] == "demo":
-        a, b, ca, cb, truth = demo_case(case["overlap"], case["seed"], case["cameras"])
-    else:
-        a, b, ca, cb, truth = trained_case(case["source"], case["pairing"], case["overlap"], case["seed"],
-                                           case["cameras"])
-    ext = robust_extent(a.means)
-    t0 = time.perf_counter()
-    with without_truth(truth, ext) as taken:
-        r = register(a, b, ca, cb, config=config)
-    hyps = r.stages.get("hypotheses", [])
-    return {**case, "reported_success": bool(r.success), "confidence": float(r.confidence), "reason": r.reason,
-            "seconds": time.perf_counter() - t0, "evidence": r.evidence, "timings": r.timings,
-            "n_gaussians": [len(a), len(b)], "taken_away": taken[0],
-            "errors": errors(r.transform, truth, b.means, ext) if r.transform is not None else None,
-            "hypotheses": [{"source": h["source"], "score": h["score"], "verified": h["verified"]["score"],
-                            "geometric": h["verified"].get("geometric"),
-                            "transform": {k: h["transform"][k] for k in ("matrix", "scale")}} for h in hyps]}
 
 
 # ------------------------------------------------------------------------------------------------
