@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import paper_table as pt  # noqa: E402
+from notes import write_keeping_notes  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
@@ -333,8 +334,7 @@ def write(out, rows, skipped):
     if skipped:
         lines += ["", "Not run: " + "; ".join(skipped)]
     md = out.with_suffix(".md")
-    notes = md.read_text().partition(NOTES_MARK)[2] if md.is_file() and NOTES_MARK in md.read_text() else ""
-    atomic_write_text(md, "\n".join(lines) + "\n" + (f"\n{NOTES_MARK}{notes}" if notes else ""))
+    write_keeping_notes(md, "\n".join(lines) + "\n", NOTES_MARK)
     atomic_write_text(out.with_suffix(".json"), json.dumps(rows, indent=1, default=str))
 
 

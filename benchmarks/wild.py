@@ -66,6 +66,7 @@ from photoreg.geometry.sim3 import Sim3  # noqa: E402
 from photoreg.geometry.transform import transform_model  # noqa: E402
 from photoreg.io import load_model  # noqa: E402
 from photoreg.registration.pipeline import GENERATORS  # noqa: E402
+from notes import write_keeping_notes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"
@@ -568,12 +569,6 @@ def markdown(rows, machine) -> str:
 NOTES_MARK = "<!-- generated above by benchmarks/wild.py; the notes below are kept when it rewrites this file -->"
 
 
-def with_notes(md: str, path: Path) -> str:
-    """md followed by the notes of the file at path (everything below NOTES_MARK), if it has them."""
-    old = path.read_text() if path.is_file() else ""
-    return md + "\n" + NOTES_MARK + old.split(NOTES_MARK, 1)[1] if NOTES_MARK in old else md
-
-
 def machine_line() -> str:
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
     return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}"
@@ -631,7 +626,7 @@ def main(argv=None):
         tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
         os.replace(tmp, path)
     md = markdown(rows, machine)
-    out.with_suffix(".md").write_text(with_notes(md, out.with_suffix(".md")))
+    write_keeping_notes(out.with_suffix(".md"), md, NOTES_MARK)
     print(md)
 
 
