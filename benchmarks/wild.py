@@ -34,7 +34,8 @@ miss, as they do on fox without cameras; any reported success is a false success
 and demo pairs, the trained pairs at seed 0).
 
 Tuning and hold-out: parameters (confidence terms, verifier tolerances, viewpoint scores) were chosen on
-the "tune" split only (leica seeds 0-4, demo seeds 0-2); everything else is "holdout" (yashica, leica seeds
+the "tune" split only (leica seeds 0-4, demo seeds 0-2; leica seeds from 10, which the default run does not
+make, are tuning cases too: wild_extra_decoys.md); everything else is "holdout" (yashica, leica seeds
 5-9, demo seeds 3-4, the trained, lowtex and sectors cases). Both are reported; wild.md says which hold-out rows had been
 seen before a choice was made.
 A registration counts as a success when photoreg reports success and it is within 2 deg / 2 % / 2 % of
@@ -82,7 +83,7 @@ TIGHT = (0.5, 0.5, 0.5)  # the calibration's "correct"
 def split_of(source: str, seed: int, kind: str = "wild") -> str:
     if kind in ("sectors", "lowtex"):  # added after every choice was made: hold-out only
         return "holdout"
-    if source == "leica" and seed < 5:
+    if source == "leica" and (seed < 5 or seed >= 10):  # seeds 10 on: tuning cases outside the default run
         return "tune"
     if source == "demo" and seed < 3:
         return "tune"
@@ -303,7 +304,7 @@ def build_cases(args) -> list[dict]:
     overlaps = [float(x) for x in args.overlaps.split(",")]
     kinds = args.kinds.split(",")
     if "wild" in kinds:
-        for source in WILD:
+        for source in args.wild_sources.split(","):
             for ov in overlaps:
                 for seed in seeds:
                     cases.append(dict(kind="wild", source=source, overlap=ov, seed=seed, cameras=False))
@@ -338,15 +339,19 @@ def build_cases(args) -> list[dict]:
                     for cams in (True, False):
                         cases.append(dict(kind="trained", source=scene, overlap=level, pairing=kind, seed=0,
                                           cameras=cams))
-    if "decoy" in kinds:
-        for source in WILD:
+    decoy_of = args.decoy_of.split(",")
+    if "decoy" in kinds and "wild" in decoy_of:
+        lo, _, hi = args.wild_decoy_seeds.partition("-")
+        for source in args.wild_sources.split(","):
             for ov in overlaps:
-                for seed in range(min(args.seeds, 5)):
+                for seed in range(int(lo), int(hi or lo) + 1) if args.wild_decoy_seeds else range(min(args.seeds, 5)):
                     cases.append(dict(kind="decoy", of="wild", source=source, overlap=ov, seed=seed, cameras=False))
+    if "decoy" in kinds and "demo" in decoy_of:
         for ov in [o for o in overlaps if o >= 0.3]:
             for seed in range(min(args.seeds, 3) + args.demo_holdout):
                 for cams in (True, False):
                     cases.append(dict(kind="decoy", of="demo", source="demo", overlap=ov, seed=seed, cameras=cams))
+    if "decoy" in kinds and "trained" in decoy_of:
         for scene in args.trained_scenes.split(","):
             for kind, level in (("shared", "moderate"), ("shared", "low"), ("disjoint", "moderate")):
                 for cams in (True, False):
@@ -586,6 +591,11 @@ def main(argv=None):
     ap.add_argument("--sector-seeds", type=int, default=3, help="seeds of the three-sector cases per wild source")
     ap.add_argument("--trained-scenes", default="snowmiku_plush,fox")
     ap.add_argument("--ablations", default=",".join(ABLATIONS), help="perturbations of the 'ablation' kind")
+    ap.add_argument("--wild-sources", default=",".join(WILD), help="the wild models of the wild and decoy cases")
+    ap.add_argument("--decoy-of", default="wild,demo,trained", help="which pairs get decoys")
+    ap.add_argument("--wild-decoy-seeds", default="", metavar="FIRST-LAST",
+                    help="seeds of the wild decoys (default: the first 5 of --seeds); leica seeds from 10 are tuning "
+                         "cases outside the default run (wild_extra_decoys.md: 10-29)")
     ap.add_argument("--split", choices=("all", "tune", "holdout"), default="all")
     ap.add_argument("--out", default=str(HERE / "results" / "wild"))
     ap.add_argument("--fresh", action="store_true", help="rerun finished cases")
