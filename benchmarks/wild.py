@@ -57,6 +57,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # notes.py, when this file is imported by path
 import photoreg  # noqa: E402,F401
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
