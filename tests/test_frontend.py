@@ -365,3 +365,22 @@ def test_each_margin_is_measured_against_its_own_best_different_answer():
     assert margin == pytest.approx(0.030 - 0.025)
     assert ratio == pytest.approx((0.030 * (0.09 + GEOMETRIC_FLOOR)) / (0.020 * (0.05 + GEOMETRIC_FLOOR)))
     assert margins(ranked[:2], pts, extent=1.0) == (pytest.approx(0.030), 1e6)  # no different answer
+
+
+def test_the_chirality_check_measures_b_as_the_ranking_does(demo_pair):
+    """chirality_check's 3D agreement of B at the answer is the ranking's (rank_hypotheses: the same
+    clouds and config.seed), not another subsample's: at seed 3 the two subsamples differ (oracle: the
+    same call at seed 0 gives another value on these >4000-point clouds)."""
+    from photoreg.registration.hypotheses import model_clouds
+    from photoreg.registration.pipeline import RegistrationConfig, chirality_check
+    from photoreg.registration.verify import geometric_agreement
+    from photoreg.registration.views import robust_bounds
+
+    d = demo_pair
+    a, b, T = d["model_a"], d["model_b"], d["truth"]
+    clouds = model_clouds(a, b, seed=3)
+    ranked = geometric_agreement(a, b, [T], seed=3, clouds=clouds)[0]
+    assert ranked != geometric_agreement(a, b, [T], seed=0, clouds=clouds)[0]
+    extent = robust_bounds(a)[1]
+    out = chirality_check(a, b, T, d["cams_a"], RegistrationConfig(seed=3), extent, 1e-3 * extent, clouds)
+    assert out["geometric_b"] == ranked

@@ -268,8 +268,9 @@ def chirality_check(model_a, model_b, T: Sim3, cams_a, config: RegistrationConfi
               renders_a=renders_a)
     # A's viewpoints for both halves (B's cameras cannot be mirrored into proper cameras)
     own = verify(model_a, model_b, T, cams_a, [T.inverse().apply_to_camera(c) for c in cams_a], **kw)
-    own.geometric = geometric_agreement(model_a, model_b, [T], clouds=(ca, cb))[0]
-    geometric = geometric_agreement(model_a, mirror, [h.transform for h in found], clouds=(ca, cm)) if found else []
+    own.geometric = geometric_agreement(model_a, model_b, [T], seed=config.seed, clouds=(ca, cb))[0]
+    geometric = geometric_agreement(model_a, mirror, [h.transform for h in found], seed=config.seed,
+                                   clouds=(ca, cm)) if found else []
     best, best_source = None, None
     for h, g in zip(found, geometric):
         v = verify(model_a, mirror, h.transform, cams_a, [h.transform.inverse().apply_to_camera(c) for c in cams_a],
