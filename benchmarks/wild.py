@@ -604,6 +604,11 @@ def main(argv=None):
     ap.add_argument("--merge", nargs="*", default=[], metavar="JSON",
                     help="add the rows of these result files (runs split across processes) before reporting")
     args = ap.parse_args(argv)
+    unknown = [x for x in args.wild_sources.split(",") if x not in WILD]
+    if unknown:
+        ap.error(f"--wild-sources: unknown {', '.join(unknown)} (one of {', '.join(WILD)})")
+    if args.wild_decoy_seeds and not all(x.isdigit() for x in args.wild_decoy_seeds.split("-", 1)):
+        ap.error(f"--wild-decoy-seeds: {args.wild_decoy_seeds!r} is not FIRST-LAST (for example 10-29)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     path = out.with_suffix(".json")
