@@ -67,6 +67,7 @@ from photoreg.eval.pairs import (correspondence_floor, errors, make_pair, mirror
 from photoreg.geometry.sim3 import Sim3  # noqa: E402
 from photoreg.geometry.transform import transform_model  # noqa: E402
 from photoreg.io import load_model  # noqa: E402
+from photoreg.io.safe import atomic_write_text  # noqa: E402
 from photoreg.registration.pipeline import GENERATORS  # noqa: E402
 from notes import write_keeping_notes  # noqa: E402
 
@@ -632,15 +633,12 @@ def main(argv=None):
             print(f"[wild]   success={row['reported_success']} conf={row['confidence']:.2f} "
                   f"rot={e.get('rot_deg', math.nan):.3f} scale%={e.get('scale_pct', math.nan):.3f} "
                   f"{row['seconds']:.0f}s {row['reason']}", file=sys.stderr, flush=True)
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps({"machine": machine, "rows": list(done.values())}, indent=1, default=float))
-            os.replace(tmp, path)
+            atomic_write_text(path, json.dumps({"machine": machine, "rows": list(done.values())}, indent=1,
+                                               default=float))
     rows = list(done.values())
     rescore(rows)
     if add_floors(rows) or args.merge:
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
-        os.replace(tmp, path)
+        atomic_write_text(path, json.dumps({"machine": machine, "rows": rows}, indent=1, default=float))
     md = markdown(rows, machine)
     write_keeping_notes(out.with_suffix(".md"), md, NOTES_MARK)
     print(md)
