@@ -59,15 +59,15 @@ def main(argv=None):
     ia, ib = splits["A"], splits["B_low"]
     a, _ = pt.trained_model(SCENE, "A", ia, params, log=lambda *x: print(*x, file=sys.stderr))
     b = random_init_model(data, ib, params)
-    rows = []
+    rows, extent = [], robust_extent(a.means)
     for seed in range(args.seeds):
-        G = random_sim3(np.random.default_rng(seed), robust_extent(a.means))  # A's frame -> B's own
+        G = random_sim3(np.random.default_rng(seed), extent)  # A's frame -> B's own
         moved = transform_model(b, G)
         for cameras in (True, False):
             ca = [data.cameras[i] for i in ia] if cameras else None
             cb = [G.apply_to_camera(data.cameras[i]) for i in ib] if cameras else None
             r = register(a, moved, ca, cb, config=RegistrationConfig())
-            e = errors(r.transform, G.inverse(), moved.means, robust_extent(a.means)) if r.transform is not None else None
+            e = errors(r.transform, G.inverse(), moved.means, extent) if r.transform is not None else None
             rows.append({"seed": seed, "cameras": cameras, "reported_success": bool(r.success),
                          "confidence": float(r.confidence), "reason": r.reason, "errors": e, "evidence": r.evidence})
             print(f"[wrong_geometry] seed {seed} cameras={cameras}: success={r.success} conf={r.confidence:.2f} "
